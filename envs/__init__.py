@@ -1,0 +1,19 @@
+"""Benchmark environments behind one pure, jit- and vmap-able API (see envs/base.py)."""
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
+from envs.registry import Registry, UnknownNameError
+
+ENVS = Registry("env")
+ENVS.register("point_robot", "envs.point_robot:PointRobot")
+
+
+def make(name: str, **kwargs) -> Env:
+    """Build a registered env; an unknown name raises UnknownNameError listing the valid ones."""
+    return ENVS.get(name)(**kwargs)
+
+
+def registered_names() -> list:
+    return ENVS.names()
+
+
+__all__ = ["ENVS", "Env", "State", "TaskSplit", "TASK_SPLIT_SEED", "UnknownNameError", "make",
+           "registered_names"]

@@ -1,0 +1,91 @@
+"""The env protocol: pure `reset(key, task) -> State` and `step(state, action) -> State`.
+
+A task is data: a pytree of parameters with a leading task axis when batched, sampled by the pure
+`sample_tasks(key, n)`, so a rollout over many tasks is a `jax.vmap` over (task, key).
+All benchmark envs have a fixed horizon: `done` marks the horizon (a truncation, never a
+terminal state), which is why value learning bootstraps through it.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+# Seed of the fixed train/test task split (documented in the README): tasks are
+# `env.sample_tasks(jax.random.key(TASK_SPLIT_SEED), n_train + n_test)`, ids [0, n_train) train.
+TASK_SPLIT_SEED = 2024
+
+
+@struct.dataclass
+class State:
+    obs: jax.Array      # [obs_dim] what the agent sees
+    reward: jax.Array   # [] reward of the step that led here (0 after reset)
+    done: jax.Array     # [] bool, True once t == episode_len
+    t: jax.Array        # [] int32 steps taken in this episode
+    physics: Any        # env-specific simulator state
+    task: Any           # the task pytree this episode runs in
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSplit:
+    """All tasks of a benchmark and which ids are held out."""
+    tasks: Any               # pytree, leading axis n_train + n_test
+    train_ids: np.ndarray    # [n_train] int
+    test_ids: np.ndarray     # [n_test] int
+    seed: int
+
+    def select(self, ids) -> Any:
+        ids = np.asarray(ids)
+        return jax.tree.map(lambda x: x[ids], self.tasks)
+
+    def to_json(self) -> dict:
+        return {
+            "seed": self.seed,
+            "train_ids": [int(i) for i in self.train_ids],
+            "test_ids": [int(i) for i in self.test_ids],
+            "tasks": jax.tree.map(lambda x: np.asarray(x).tolist(), self.tasks),
+        }
+
+
+class Env(abc.ABC):
+    """Subclasses set the class attributes and implement the three pure functions."""
+    name: str
+    obs_dim: int
+    act_dim: int
+    episode_len: int
+    n_train_tasks: int
+    n_test_tasks: int
+    action_high: float   # actions live in [-action_high, action_high]^act_dim
+    # Return-to-go scale of the Decision Transformer input (original code: 10 Point-Robot, else 500).
+    rtg_scale: float = 500.0
+
+    @abc.abstractmethod
+    def sample_tasks(self, key: jax.Array, n: int) -> Any:
+        """Pytree of task parameters with leading axis n."""
+
+    @abc.abstractmethod
+    def reset(self, key: jax.Array, task: Any) -> State:
+        ...
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array) -> State:
+        ...
+
+    def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
+        n = self.n_train_tasks + self.n_test_tasks
+        tasks = jax.tree.map(np.asarray, self.sample_tasks(jax.random.key(seed), n))
+        return TaskSplit(tasks=tasks, train_ids=np.arange(self.n_train_tasks),
+                         test_ids=np.arange(self.n_train_tasks, n), seed=seed)
+
+    def random_action(self, key: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, (self.act_dim,), minval=-self.action_high,
+                                  maxval=self.action_high)
+
+
+def clip_action(action: jax.Array, high: float) -> jax.Array:
+    return jnp.clip(action, -high, high)

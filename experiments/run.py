@@ -1,0 +1,113 @@
+"""python -m experiments.run: the whole Meta-DT pipeline for one env, dataset and mode.
+
+Only this entry point parses flags. Bad input ends in one `error: ...` line and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from envs import registered_names
+    from metadt_jax.config import ALGOS, DATASETS, MODES, PRESETS
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.run",
+        description="Generate the offline datasets (per-task SAC), pretrain the context-aware "
+                    "world model (Alg. 1), train Meta-DT (Alg. 2, 3) and evaluate it on the "
+                    "held-out tasks (Alg. 4 few-shot or Alg. 5 zero-shot). Stages whose output "
+                    "is already in --cache for the same config are reused.")
+    p.add_argument("--env", required=True, help=f"benchmark: {', '.join(registered_names())}")
+    p.add_argument("--mode", default="zero_shot",
+                   help=f"evaluation: {' or '.join(MODES)} (default zero_shot)")
+    p.add_argument("--dataset", default="medium",
+                   help=f"offline data type: {', '.join(DATASETS)} (default medium)")
+    p.add_argument("--algo", default="meta_dt",
+                   help=f"algorithm or ablation: {', '.join(ALGOS.names())} (default meta_dt)")
+    p.add_argument("--preset", default="default",
+                   help=f"hyperparameters: {', '.join(PRESETS.names())}; paper = the paper's "
+                        "tables (GPU), default = minutes on a 2-core CPU, smoke = seconds")
+    p.add_argument("--seed", default="0", help="first seed, an integer >= 0 (default 0)")
+    p.add_argument("--num-seeds", default="1",
+                   help="seeds seed .. seed+N-1, trained and evaluated together (default 1)")
+    p.add_argument("--out", default=None,
+                   help="run directory for config.json and results.json "
+                        "(default runs/<env>-<dataset>-<algo>-<mode>-seed<seed>)")
+    p.add_argument("--cache", default="cache",
+                   help="where datasets and model checkpoints are kept and reused "
+                        "(default ./cache)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                   help="override one config value, e.g. --set meta_dt.steps=2000 (repeatable; "
+                        "stages: sac, data, world_model, meta_dt, eval)")
+    p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+class UsageError(Exception):
+    pass
+
+
+def _int(name: str, text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise UsageError(f"--{name} must be an integer; got {text!r}") from None
+
+
+def parse_overrides(items) -> dict:
+    overrides: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        stage, dot, field = key.partition(".")
+        if not sep or not dot or not field:
+            raise UsageError(f"--set takes STAGE.FIELD=VALUE; got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        overrides.setdefault(stage, {})[field] = value
+    return overrides
+
+
+class _Parser(argparse.ArgumentParser):
+    pass
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    # argparse's own usage errors already print one line and exit 2.
+    args = parser.parse_args(argv)
+    from metadt_jax.config import resolve
+    from metadt_jax.errors import USER_ERRORS
+    try:
+        seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
+        cfg = resolve(args.env, args.preset, algo=args.algo, mode=args.mode,
+                      dataset=args.dataset, seed=seed, num_seeds=num_seeds,
+                      overrides=parse_overrides(args.set))
+        if args.dry_run:
+            print(json.dumps(cfg.to_dict(), indent=2))
+            return 0
+        out = args.out or os.path.join(
+            "runs", f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed{cfg.seed}")
+        from metadt_jax.pipeline import run
+        results = run(cfg, out, cache=args.cache, progress=not args.quiet)
+    except (UsageError, *USER_ERRORS) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    se = f" ± {results['test_return_se']:.2f}" if len(results["seeds"]) > 1 else ""
+    print(f"{cfg.env} {cfg.dataset} {cfg.algo} {cfg.mode}: test return "
+          f"{results['test_return_mean']:.2f}{se} (train tasks {results['train_return_mean']:.2f})"
+          f"; results in {os.path.join(out, 'results.json')}")
+    print("stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in
+                                        results["stage_seconds"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

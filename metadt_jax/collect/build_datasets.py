@@ -1,0 +1,138 @@
+"""Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint whose normalised
+return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high], Expert = the
+final (converged) policy, Mixed = the first (1 - f) of the medium and the first f of the expert
+episodes of each task. Trajectories sample the stochastic policy."""
+from __future__ import annotations
+
+import time
+from typing import Dict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import Env, TaskSplit
+from metadt_jax.collect.rollout import random_policy, rollout_episodes
+from metadt_jax.collect.sac import make_policy, make_sac
+from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
+from metadt_jax.data.dataset import OfflineDataset, make_dataset
+from metadt_jax.progress import Progress
+
+RANDOM_SCORE_EPISODES = 100
+
+
+def train_sac(env: Env, tasks, cfg: SACConfig, key, progress: bool = True):
+    """SAC on every task at once. Returns (actor checkpoints [task, n_ckpt, ...],
+    training-episode returns [task, n_episodes])."""
+    init, run_segments = make_sac(env, cfg)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    carry = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
+    n_ckpt = cfg.total_steps // cfg.save_every
+    chunk = max(1, min(n_ckpt, n_ckpt // 10))   # ~10 progress lines
+    run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)
+    bar = Progress("sac", cfg.total_steps, "env steps/task", progress)
+    checkpoints, returns, done = [], [], 0
+    while done < n_ckpt:
+        n = min(chunk, n_ckpt - done)
+        carry, ckpt, ret = run(carry, n)
+        checkpoints.append(ckpt)
+        returns.append(ret)
+        done += n
+        ret_np = np.asarray(ret)
+        recent = float(np.nanmean(ret_np)) if np.isfinite(ret_np).any() else float("nan")
+        bar.update(done * cfg.save_every, episode_return=recent)
+    checkpoints = jax.tree.map(lambda *x: jnp.concatenate(x, 1), *checkpoints)
+    returns = np.concatenate([np.asarray(r) for r in returns], 1)
+    episode_returns = np.stack([r[~np.isnan(r)] for r in returns])
+    return checkpoints, episode_returns
+
+
+def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key) -> np.ndarray:
+    """Mean return of every checkpoint on its own task: [task, n_ckpt]."""
+    policy = make_policy(env, cfg)
+
+    def score_one(params, task, key):
+        return rollout_episodes(env, policy, params, task, key, cfg.score_episodes).rewards.sum(
+            -1).mean()
+
+    def score_task(ckpts, task, key):
+        n_ckpt = jax.tree.leaves(ckpts)[0].shape[0]
+        return jax.vmap(score_one, in_axes=(0, None, 0))(ckpts, task,
+                                                         jax.random.split(key, n_ckpt))
+
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    return np.asarray(jax.jit(jax.vmap(score_task))(checkpoints, tasks,
+                                                    jax.random.split(key, n_tasks)))
+
+
+def random_returns(env: Env, tasks, key) -> np.ndarray:
+    """Mean return of the uniform-random policy per task: [task]."""
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    run = jax.vmap(lambda task, k: rollout_episodes(env, random_policy(env), None, task, k,
+                                                    RANDOM_SCORE_EPISODES).rewards.sum(-1).mean())
+    return np.asarray(jax.jit(run)(tasks, jax.random.split(key, n_tasks)))
+
+
+def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float):
+    """Per task, the checkpoint whose normalised score is closest to the middle of [low, high].
+    scores [task, n_ckpt], r_random [task] -> (ids [task], normalised [task, n_ckpt])."""
+    r_expert = scores[:, -1:]
+    normalised = (scores - r_random[:, None]) / np.maximum(r_expert - r_random[:, None], 1e-8)
+    distance = np.abs(normalised - (low + high) / 2)
+    in_range = (normalised >= low) & (normalised <= high)
+    # Prefer in-range checkpoints; fall back to the nearest one (recorded in the metadata).
+    return np.argmin(np.where(in_range, distance, distance + 1e6), 1), normalised
+
+
+def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
+                     progress: bool = True) -> Dict[str, OfflineDataset]:
+    """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets."""
+    key = jax.random.key(data_cfg.seed)
+    k_sac, k_score, k_random, k_medium, k_expert = jax.random.split(key, 5)
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    t0 = time.perf_counter()
+    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, progress)
+    t_sac = time.perf_counter() - t0
+    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score)
+    r_random = random_returns(env, tasks, k_random)
+    medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
+                                           data_cfg.medium_high)
+    policy = make_policy(env, sac_cfg)
+    pick = lambda ids: jax.tree.map(lambda x: x[jnp.arange(n_tasks), ids], checkpoints)
+    collect = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
+        env, policy, p, task, k, data_cfg.episodes_per_task)))
+    last = np.full(n_tasks, scores.shape[1] - 1)
+    trajectories = {
+        "medium": collect(pick(jnp.asarray(medium_ids)), tasks, jax.random.split(k_medium,
+                                                                                 n_tasks)),
+        "expert": collect(pick(jnp.asarray(last)), tasks, jax.random.split(k_expert, n_tasks)),
+    }
+    n_expert = int(round(data_cfg.mixed_expert_fraction * data_cfg.episodes_per_task))
+    trajectories["mixed"] = jax.tree.map(
+        lambda m, e: jnp.concatenate([m[:, :data_cfg.episodes_per_task - n_expert],
+                                      e[:, :n_expert]], 1),
+        trajectories["medium"], trajectories["expert"])
+    generator = {"sac": sac_cfg.__dict__, "data": data_cfg.__dict__,
+                 "hash": stage_hash(sac_cfg, data_cfg), "sac_seconds": t_sac}
+    sac_summary = {
+        "random_return": r_random.tolist(), "expert_return": scores[:, -1].tolist(),
+        "medium_checkpoint": medium_ids.tolist(),
+        "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
+        "medium_normalised_return": normalised[np.arange(n_tasks), medium_ids].tolist(),
+        "medium_in_range": bool(np.all((normalised[np.arange(n_tasks), medium_ids] >=
+                                        data_cfg.medium_low) &
+                                       (normalised[np.arange(n_tasks), medium_ids] <=
+                                        data_cfg.medium_high))),
+        "checkpoint_scores": scores.tolist(),
+        "final_training_episode_return": train_returns[:, -1].tolist(),
+    }
+    datasets = {}
+    for name, traj in trajectories.items():
+        arrays = {"observations": traj.observations, "actions": traj.actions,
+                  "rewards": traj.rewards, "next_observations": traj.next_observations,
+                  "terminals": np.zeros(traj.rewards.shape, bool)}
+        datasets[name] = make_dataset(jax.tree.map(np.asarray, arrays), env=env,
+                                      dataset_type=name, split_json=split.to_json(),
+                                      generator=generator, extra={"sac": sac_summary})
+    return datasets

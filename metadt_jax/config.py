@@ -1,0 +1,267 @@
+"""Typed, frozen configs, one per stage, and per-env presets from the paper's tables.
+
+`resolve(env, preset, **choices)` gives the RunConfig of a run; `validate` checks every value
+range and raises ConfigError naming the field and what is accepted. Configs are dumped beside
+every run's outputs (`to_dict`) and hashed (`stage_hash`) to decide whether a saved stage output
+can be reused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any, Dict
+
+from envs.registry import Registry
+from metadt_jax.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Per-task SAC (paper Table 4)."""
+    total_steps: int = 2000
+    warmup_steps: int = 100        # uniform-random actions before the first update
+    save_every: int = 40           # checkpoint frequency (env steps)
+    hidden: int = 128
+    batch_size: int = 256
+    lr: float = 3e-4
+    tau: float = 0.005
+    gamma: float = 0.99
+    alpha: float = 0.2             # fixed entropy coefficient
+    score_episodes: int = 10       # episodes scoring each checkpoint
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    episodes_per_task: int = 100
+    medium_low: float = 1 / 3      # medium: normalised return in [medium_low, medium_high]
+    medium_high: float = 1 / 2
+    mixed_expert_fraction: float = 0.3
+    seed: int = 0                  # seed of SAC and of the rollouts
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """Context-aware world model (paper Sec. 4.1, App. D)."""
+    context_horizon: int = 4       # h
+    input_embed_dim: int = 16      # Linear -> 16 per input of the context encoder
+    gru_hidden: int = 128
+    latent_dim: int = 16           # dim of z
+    decoder_hidden: int = 128
+    decoder_layers: int = 2
+    decoders: str = "both"         # paper: both; original: one per env ("reward"|"transition")
+    reward_uses_next_state: bool = True   # App. D and original: R(s, a, s', z)
+    lr: float = 1e-3
+    batch_size: int = 128
+    steps: int = 20000
+    grad_clip: float = 1.0
+    valid_every: int = 1000        # model selection on held-out episodes of TRAINING tasks
+    valid_fraction: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaDTConfig:
+    """Causal transformer and its training (paper Sec. 4.3, App. D, Table 6)."""
+    seq_len: int = 8               # K
+    prompt_len: int = 3            # k
+    n_layers: int = 3
+    n_heads: int = 1
+    d_model: int = 128
+    mlp_dim: int = 512
+    dropout: float = 0.1
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 10000
+    grad_clip: float = 0.25
+    batch_size: int = 128
+    steps: int = 100000
+    use_context: bool = True       # z tokens from the frozen context encoder
+    use_prompt: bool = True        # 3-token-per-step prompt prefix
+    z_layout: str = "token"        # paper: own z token (3k + 4K tokens); original: "fused"
+    prompt_selection: str = "argmax"   # paper: argmax; original: "proportional"; "random" = w/o_com
+    demo_trajectories: int = 5     # top-return trajectories per training task form D_demo
+    prompt_dropout: float = 0.2    # fraction of training samples without prompt (for zero-shot)
+    no_prompt_steps: int = 0       # original: the first 20k steps train without a prompt
+    log_every: int = 1000
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    zero_shot_episodes: int = 5    # independent episodes per test task
+    few_shot_episodes: int = 5     # sequential episodes per test task (first one has no prompt)
+    target_return: str = "train_task_best_mean"   # G*, from training tasks only
+    train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    env: str
+    preset: str
+    algo: str
+    mode: str
+    dataset: str
+    seed: int
+    num_seeds: int
+    sac: SACConfig
+    data: DatasetConfig
+    world_model: WorldModelConfig
+    meta_dt: MetaDTConfig
+    eval: EvalConfig
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+MODES = ("zero_shot", "few_shot")
+DATASETS = ("medium", "expert", "mixed")
+CHOICES = {
+    "decoders": ("both", "reward", "transition"),
+    "z_layout": ("token", "fused"),
+    "prompt_selection": ("argmax", "proportional", "random"),
+    "target_return": ("train_task_best_mean", "train_task_best_max"),
+}
+
+# Algorithms are configs of one backbone: each entry maps a MetaDTConfig to its variant.
+ALGOS = Registry("algo")
+ALGOS.register("meta_dt", lambda c: c)
+ALGOS.register("dt", lambda c: dataclasses.replace(c, use_context=False, use_prompt=False))
+ALGOS.register("wo_context", lambda c: dataclasses.replace(c, use_context=False))
+ALGOS.register("wo_com", lambda c: dataclasses.replace(c, prompt_selection="random"))
+ALGOS.register("wo_prompt", lambda c: dataclasses.replace(c, use_prompt=False))
+
+# Presets: per env, stage -> field overrides. "paper" follows the paper's Tables 4 and 6; the
+# default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds.
+PRESETS = Registry("preset")
+_ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
+    "point_robot": {
+        "paper": {
+            "sac": dict(total_steps=2000, warmup_steps=100, save_every=40),
+            "world_model": dict(steps=20000),
+            "meta_dt": dict(seq_len=8, prompt_len=3, lr=1e-4, steps=100000),
+        },
+        "default": {
+            "sac": dict(total_steps=2000, warmup_steps=100, save_every=40, hidden=64,
+                        batch_size=64),
+            "world_model": dict(steps=4000, valid_every=500),
+            "meta_dt": dict(seq_len=8, prompt_len=3, lr=3e-4, steps=4000, warmup_steps=1000,
+                            d_model=64, mlp_dim=256, log_every=250),
+        },
+        "smoke": {
+            "sac": dict(total_steps=400, warmup_steps=100, save_every=40, hidden=32,
+                        batch_size=32, score_episodes=2),
+            "data": dict(episodes_per_task=10),
+            "world_model": dict(steps=200, valid_every=100, gru_hidden=32, decoder_hidden=32,
+                                batch_size=32),
+            "meta_dt": dict(seq_len=4, prompt_len=2, steps=100, warmup_steps=10, d_model=32,
+                            mlp_dim=64, n_layers=1, batch_size=32, log_every=50),
+            "eval": dict(zero_shot_episodes=2, few_shot_episodes=2, train_tasks_evaluated=2),
+        },
+    },
+}
+for _name in ("paper", "default", "smoke"):
+    PRESETS.register(_name, _name)
+
+
+def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: str = "zero_shot",
+            dataset: str = "medium", seed: int = 0, num_seeds: int = 1,
+            overrides: Dict[str, Dict[str, Any]] | None = None) -> RunConfig:
+    """The RunConfig for one run; raises UnknownNameError / ConfigError on bad input."""
+    from envs import ENVS
+    ENVS.check(env)
+    PRESETS.check(preset)
+    ALGOS.check(algo)
+    _check_choice("mode", mode, MODES)
+    _check_choice("dataset", dataset, DATASETS)
+    if env not in _ENV_PRESETS:
+        raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
+                          f"{', '.join(sorted(_ENV_PRESETS))}")
+    stage_overrides = {k: dict(v) for k, v in _ENV_PRESETS[env][preset].items()}
+    for stage, fields in (overrides or {}).items():
+        stage_overrides.setdefault(stage, {}).update(fields)
+    stages = {}
+    for stage, cls in (("sac", SACConfig), ("data", DatasetConfig),
+                       ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),
+                       ("eval", EvalConfig)):
+        fields = stage_overrides.pop(stage, {})
+        unknown = set(fields) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ConfigError(f"unknown {stage} field(s) {sorted(unknown)}; valid: "
+                              f"{', '.join(f.name for f in dataclasses.fields(cls))}")
+        stages[stage] = cls(**fields)
+    if stage_overrides:
+        raise ConfigError(f"unknown config stage(s) {sorted(stage_overrides)}; valid: "
+                          "sac, data, world_model, meta_dt, eval")
+    stages["meta_dt"] = ALGOS.get(algo)(stages["meta_dt"])
+    cfg = RunConfig(env=env, preset=preset, algo=algo, mode=mode, dataset=dataset, seed=seed,
+                    num_seeds=num_seeds, **stages)
+    validate(cfg)
+    return cfg
+
+
+def _check_choice(field: str, value: Any, accepted) -> None:
+    if value not in accepted:
+        raise ConfigError(f"{field} must be one of {', '.join(map(str, accepted))}; got {value!r}")
+
+
+def _check(cond: bool, field: str, accepted: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{field} must be {accepted}; got {value!r}")
+
+
+def validate(cfg: RunConfig) -> None:
+    s, d, w, m, e = cfg.sac, cfg.data, cfg.world_model, cfg.meta_dt, cfg.eval
+    _check(cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
+    _check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
+    for name, value in (("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
+                        ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
+                        ("sac.score_episodes", s.score_episodes),
+                        ("data.episodes_per_task", d.episodes_per_task),
+                        ("world_model.steps", w.steps), ("world_model.batch_size", w.batch_size),
+                        ("world_model.valid_every", w.valid_every),
+                        ("world_model.gru_hidden", w.gru_hidden),
+                        ("world_model.latent_dim", w.latent_dim),
+                        ("meta_dt.steps", m.steps), ("meta_dt.batch_size", m.batch_size),
+                        ("meta_dt.n_layers", m.n_layers), ("meta_dt.d_model", m.d_model),
+                        ("meta_dt.log_every", m.log_every),
+                        ("meta_dt.demo_trajectories", m.demo_trajectories),
+                        ("eval.zero_shot_episodes", e.zero_shot_episodes),
+                        ("eval.few_shot_episodes", e.few_shot_episodes),
+                        ("eval.train_tasks_evaluated", e.train_tasks_evaluated)):
+        _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
+    _check(0 <= s.warmup_steps < s.total_steps, "sac.warmup_steps",
+           "in [0, sac.total_steps)", s.warmup_steps)
+    _check(s.total_steps % s.save_every == 0, "sac.total_steps",
+           "a multiple of sac.save_every", s.total_steps)
+    _check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
+           "0 < low <= high < 1", (d.medium_low, d.medium_high))
+    _check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
+           d.mixed_expert_fraction)
+    _check(w.context_horizon >= 1, "world_model.context_horizon (h)", "an integer >= 1",
+           w.context_horizon)
+    _check(w.steps % w.valid_every == 0, "world_model.steps",
+           "a multiple of world_model.valid_every", w.steps)
+    _check(0 < w.valid_fraction < 1, "world_model.valid_fraction", "in (0, 1)", w.valid_fraction)
+    _check(m.seq_len >= 1, "meta_dt.seq_len (K)", "an integer >= 1", m.seq_len)
+    _check(1 <= m.prompt_len <= m.seq_len, "meta_dt.prompt_len (k)",
+           "an integer in [1, K]", m.prompt_len)
+    _check(m.d_model % m.n_heads == 0, "meta_dt.n_heads", "a divisor of d_model", m.n_heads)
+    _check(0 <= m.dropout < 1, "meta_dt.dropout", "in [0, 1)", m.dropout)
+    _check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)
+    _check(m.steps % m.log_every == 0, "meta_dt.steps", "a multiple of meta_dt.log_every",
+           m.steps)
+    _check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
+    _check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
+           m.no_prompt_steps)
+    for lr_name, lr in (("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr)):
+        _check(lr > 0, lr_name, "> 0", lr)
+    _check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
+    _check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
+    _check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])
+    _check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
+
+
+def stage_hash(*parts: Any) -> str:
+    """Short content hash of config pieces: a saved stage output is reused only on equal hash."""
+    blob = json.dumps([dataclasses.asdict(p) if dataclasses.is_dataclass(p) else p
+                       for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]

@@ -1,0 +1,92 @@
+"""Pure array functions shared by training and evaluation, so both build inputs identically:
+return-to-go, zero-padded h-step contexts, left-padded K-step windows, statistics from
+training tasks only, and batch sampling inside jit."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def return_to_go(rewards: jax.Array) -> jax.Array:
+    """R̂_t = sum_{i >= t} r_i (undiscounted, DT Sec. 3.2) along the last axis. [..., T] -> [..., T]."""
+    return jnp.flip(jnp.cumsum(jnp.flip(rewards, -1), -1), -1)
+
+
+class Context(NamedTuple):
+    """The h transitions before step t, oldest first (paper Eq. 2: mu_t ends with s_t, which is
+    the next state of the last transition). Steps before the episode start are zeros."""
+    obs: jax.Array        # [h, obs_dim]
+    actions: jax.Array    # [h, act_dim]
+    rewards: jax.Array    # [h]
+    next_obs: jax.Array   # [h, obs_dim]
+
+
+def context_window(obs, actions, rewards, next_obs, t, h: int) -> Context:
+    """Context mu_t from one episode's arrays ([T, dim]; only indices < t are read).
+
+    The same function serves training (full offline episodes) and evaluation (the episode's
+    buffers filled up to t), so padding at episode starts is identical in both.
+    """
+    idx = t - h + jnp.arange(h)                  # [h] steps t-h .. t-1
+    valid = idx >= 0
+    safe = jnp.clip(idx, 0, obs.shape[0] - 1)
+
+    def take(x):
+        picked = x[safe]
+        mask = valid.reshape((h,) + (1,) * (picked.ndim - 1))
+        return jnp.where(mask, picked, 0.0)
+
+    return Context(take(obs), take(actions), take(rewards), take(next_obs))
+
+
+def all_contexts(obs, actions, rewards, next_obs, h: int) -> Context:
+    """Contexts of every step of one episode: fields [T, h, ...]."""
+    steps = jnp.arange(obs.shape[0])
+    return jax.vmap(lambda t: context_window(obs, actions, rewards, next_obs, t, h))(steps)
+
+
+class Window(NamedTuple):
+    """K steps ending at step t, left-padded where t < K-1 (mask 0, values 0)."""
+    index: jax.Array      # [K] step index (clipped to 0 on padding)
+    mask: jax.Array       # [K] 1 for real steps
+
+
+def window_indices(t, length: int) -> Window:
+    idx = t - length + 1 + jnp.arange(length)
+    return Window(jnp.maximum(idx, 0), (idx >= 0).astype(jnp.float32))
+
+
+def gather_window(x: jax.Array, window: Window) -> jax.Array:
+    """x [T, ...] -> [K, ...] with padded steps zeroed."""
+    picked = x[window.index]
+    return picked * window.mask.reshape((-1,) + (1,) * (picked.ndim - 1))
+
+
+class Normalizer(NamedTuple):
+    mean: jax.Array   # [obs_dim]
+    std: jax.Array    # [obs_dim]
+
+    def __call__(self, obs):
+        return (obs - self.mean) / self.std
+
+
+def state_normalizer(train_observations: np.ndarray) -> Normalizer:
+    """Mean/std over all TRAINING-task observations ([task, episode, time, dim])."""
+    flat = np.asarray(train_observations).reshape(-1, train_observations.shape[-1])
+    return Normalizer(jnp.asarray(flat.mean(0)), jnp.asarray(flat.std(0) + 1e-6))
+
+
+def target_return(train_rewards: np.ndarray, statistic: str) -> float:
+    """G* from training tasks only ([task, episode, time] rewards): the mean (or max) over
+    training tasks of each task's best offline return. The original used the test task's best
+    return, which leaks test-task knowledge."""
+    best = np.asarray(train_rewards).sum(-1).max(1)    # [task]
+    return float(best.mean() if statistic == "train_task_best_mean" else best.max())
+
+
+def top_return_episodes(rewards: jax.Array, n: int) -> jax.Array:
+    """Ids of the n highest-return episodes per task: [task, episode, T] -> [task, n]."""
+    return jax.lax.top_k(rewards.sum(-1), n)[1]

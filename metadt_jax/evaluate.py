@@ -1,0 +1,153 @@
+"""Algorithms 4 and 5: few-shot and zero-shot evaluation on held-out tasks, each one compiled
+rollout (`lax.scan` over time with a fixed K-step window and mask) vmapped over tasks and
+episodes. Inputs are built by the same functions as in training (context windows, K windows,
+normalisation), and the target return G* and the state statistics come from training tasks.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from envs.base import Env
+from metadt_jax.config import EvalConfig, MetaDTConfig, WorldModelConfig
+from metadt_jax.data.sampling import context_window, gather_window, return_to_go, window_indices
+from metadt_jax.models.transformer import Segment
+from metadt_jax.prompt import prompt_window_sums, select_prompt_start
+from metadt_jax.train.meta_dt import prompt_segment
+
+
+class PolicyParams(NamedTuple):
+    """Everything one seed's agent needs at test time (a pytree: vmap over seeds)."""
+    transformer: dict
+    world_model: Optional[dict]
+    obs_mean: jax.Array       # [obs_dim] from training tasks
+    obs_std: jax.Array        # [obs_dim]
+    target_return: jax.Array  # [] G*, from training tasks
+
+
+class DemoBank(NamedTuple):
+    """D_demo of one test task: the agent's own finished episodes (Alg. 4 line 11)."""
+    rtg: jax.Array        # [N, T] scaled return-to-go
+    obs: jax.Array        # [N, T, obs_dim] normalised
+    actions: jax.Array    # [N, T, act_dim] in [-1, 1]
+    window_sums: jax.Array  # [N, T - k + 1] world-model error of every prompt window
+    count: jax.Array      # [] episodes stored
+
+
+class Episode(NamedTuple):
+    observations: jax.Array       # [T, obs_dim]
+    actions: jax.Array            # [T, act_dim]
+    rewards: jax.Array            # [T]
+    next_observations: jax.Array  # [T, obs_dim]
+    z: jax.Array                  # [T, latent] the task representation used at each step
+
+
+class Evaluator(NamedTuple):
+    zero_shot: Callable      # (params, tasks, key) -> returns [n_tasks, zero_shot_episodes]
+    few_shot: Callable       # (params, tasks, key) -> returns [n_tasks, few_shot_episodes]
+    run_episode: Callable    # (params, task, key, bank) -> Episode
+    empty_bank: Callable     # (n) -> DemoBank with room for n episodes
+
+
+def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
+                   eval_cfg: EvalConfig, transformer, world_model):
+    T, K, k, h = env.episode_len, dt_cfg.seq_len, dt_cfg.prompt_len, wm_cfg.context_horizon
+    latent = wm_cfg.latent_dim
+    high, scale = env.action_high, env.rtg_scale
+
+    def run_episode(params: PolicyParams, task, key, bank: DemoBank) -> Episode:
+        k_reset, k_steps = jax.random.split(key)
+        state = env.reset(k_reset, task)
+        bufs = dict(obs=jnp.zeros((T + 1, env.obs_dim)), act=jnp.zeros((T, env.act_dim)),
+                    rew=jnp.zeros(T), rtg=jnp.zeros(T), z=jnp.zeros((T, latent)))
+        prompt_on = (bank.count > 0).astype(jnp.float32)
+
+        def step(carry, inputs):
+            state, bufs, achieved = carry
+            t, key = inputs
+            k_demo, k_start = jax.random.split(key)
+            obs = bufs["obs"].at[t].set(state.obs)
+            if dt_cfg.use_context:
+                # z_t from the agent's own last h steps, zero-padded at the episode start.
+                ctx = context_window(obs[:T], bufs["act"], bufs["rew"], obs[1:], t, h)
+                z_t = world_model.apply(params.world_model, ctx, method=world_model.encode)
+            else:
+                z_t = jnp.zeros(latent)
+            # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
+            rtg = bufs["rtg"].at[t].set((params.target_return - achieved) / scale)
+            z = bufs["z"].at[t].set(z_t)
+            w = window_indices(t, K)
+            norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
+            main = Segment(rtg=gather_window(rtg, w), obs=gather_window(norm_obs, w),
+                           actions=gather_window(bufs["act"] / high, w),
+                           timesteps=(w.index * w.mask).astype(jnp.int32), mask=w.mask,
+                           z=gather_window(z, w))
+            prompt = None
+            if dt_cfg.use_prompt:
+                # Alg. 4 line 7 / Alg. 3: a stored episode, then its complementary window.
+                d = jax.random.randint(k_demo, (), 0, jnp.maximum(bank.count, 1))
+                start = select_prompt_start(bank.window_sums[d], k_start,
+                                            dt_cfg.prompt_selection)
+                prompt = prompt_segment(bank.rtg[d], bank.obs[d], bank.actions[d], start, k)
+            action = transformer.apply(params.transformer, main, prompt, prompt_on)[-1] * high
+            next_state = env.step(state, action)
+            bufs = dict(obs=obs.at[t + 1].set(next_state.obs), act=bufs["act"].at[t].set(action),
+                        rew=bufs["rew"].at[t].set(next_state.reward), rtg=rtg, z=z)
+            return (next_state, bufs, achieved + next_state.reward), None
+
+        (_, bufs, _), _ = jax.lax.scan(step, (state, bufs, 0.0),
+                                       (jnp.arange(T), jax.random.split(k_steps, T)))
+        return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"])
+
+    def empty_bank(n: int) -> DemoBank:
+        return DemoBank(jnp.zeros((n, T)), jnp.zeros((n, T, env.obs_dim)),
+                        jnp.zeros((n, T, env.act_dim)), jnp.zeros((n, T - k + 1)),
+                        jnp.zeros((), jnp.int32))
+
+    def add_to_bank(params: PolicyParams, bank: DemoBank, ep: Episode) -> DemoBank:
+        if dt_cfg.use_prompt and dt_cfg.prompt_selection != "random":
+            sums = prompt_window_sums(world_model, params.world_model, wm_cfg, dt_cfg,
+                                      ep.observations, ep.actions, ep.rewards,
+                                      ep.next_observations)
+        else:
+            sums = jnp.zeros(T - k + 1)
+        i = bank.count
+        return DemoBank(bank.rtg.at[i].set(return_to_go(ep.rewards) / scale),
+                        bank.obs.at[i].set((ep.observations - params.obs_mean) / params.obs_std),
+                        bank.actions.at[i].set(ep.actions / high),
+                        bank.window_sums.at[i].set(sums), i + 1)
+
+    def zero_shot(params: PolicyParams, tasks, key) -> jax.Array:
+        """Alg. 5: no prompt; returns [n_tasks, zero_shot_episodes]."""
+        n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+        n = eval_cfg.zero_shot_episodes
+        keys = jax.random.split(key, (n_tasks, n))
+        bank = empty_bank(1)
+        per_task = lambda task, ks: jax.vmap(
+            lambda kk: run_episode(params, task, kk, bank).rewards.sum())(ks)
+        return jax.vmap(per_task)(tasks, keys)
+
+    def few_shot(params: PolicyParams, tasks, key) -> jax.Array:
+        """Alg. 4: episodes in sequence, each finished one joins D_demo; returns
+        [n_tasks, few_shot_episodes] (episode 0 runs with an empty D_demo, i.e. no prompt)."""
+        n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+        n = eval_cfg.few_shot_episodes
+
+        def per_task(task, key):
+            def episode(bank, kk):
+                ep = run_episode(params, task, kk, bank)
+                return add_to_bank(params, bank, ep), ep.rewards.sum()
+            _, returns = jax.lax.scan(episode, empty_bank(n), jax.random.split(key, n))
+            return returns
+
+        return jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks))
+
+    return Evaluator(zero_shot, few_shot, run_episode, empty_bank)
+
+
+def few_shot_score(returns: jax.Array) -> jax.Array:
+    """Reported few-shot return: the mean over the episodes that had a prompt (all but the
+    first), or the only episode if there is one. returns [..., N] -> [...]."""
+    return returns[..., 1:].mean(-1) if returns.shape[-1] > 1 else returns[..., 0]

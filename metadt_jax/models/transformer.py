@@ -1,0 +1,127 @@
+"""The Meta-DT causal transformer (paper Sec. 4.3, App. D) and its variants by config.
+
+Token layout of one sample, in order (paper): prompt (R̂*, s*, a*) x k, then (z, R̂, s, a) x K:
+3k + 4K tokens under one causal mask. `z_layout="fused"` is the original code's layout, with z
+concatenated into the state token: 3k + 3K tokens. Without context (`use_context=False`) the
+main part is (R̂, s, a) x K as in DT. The prompt has its own embeddings; every token of a step
+gets that step's timestep embedding (no position embedding, so masking the prompt out is the
+same as removing it). Actions are read from the state tokens of the main part.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from metadt_jax.config import MetaDTConfig
+
+_MASKED = -1e9   # finite, so a query row with every key masked (padding) gives no NaN
+
+
+class Segment(NamedTuple):
+    """A sequence segment of L steps (L = K for the main part, k for the prompt)."""
+    rtg: jax.Array        # [L]  scaled return-to-go
+    obs: jax.Array        # [L, obs_dim] normalised states
+    actions: jax.Array    # [L, act_dim] actions / action_high
+    timesteps: jax.Array  # [L] int
+    mask: jax.Array       # [L] 1 = real step
+    z: Optional[jax.Array] = None   # [L, latent_dim] (main part with context)
+
+
+def interleave(*streams: jax.Array) -> jax.Array:
+    """[L, d] streams (x1, x2, ...) -> [L * n, d] as x1_0, x2_0, ..., x1_1, x2_1, ..."""
+    return jnp.stack(streams, 1).reshape((-1,) + streams[0].shape[1:])
+
+
+def attention_mask(key_mask: jax.Array) -> jax.Array:
+    """Causal mask combined with key padding: [N] -> [N, N] bool, query i may see key j iff
+    j <= i and key j is real."""
+    n = key_mask.shape[0]
+    causal = jnp.tril(jnp.ones((n, n), bool))
+    return causal & (key_mask[None, :] > 0)
+
+
+class SelfAttention(nn.Module):
+    d_model: int
+    n_heads: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic):
+        n, d = x.shape
+        hd = d // self.n_heads
+        qkv = nn.Dense(3 * d, name="qkv")(x).reshape(n, 3, self.n_heads, hd)
+        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]                    # [n, heads, hd]
+        logits = jnp.einsum("qhd,khd->hqk", q, k) / jnp.sqrt(hd)
+        logits = jnp.where(mask[None], logits, _MASKED)
+        weights = nn.Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)
+        out = jnp.einsum("hqk,khd->qhd", weights, v).reshape(n, d)
+        return nn.Dropout(self.dropout)(nn.Dense(d, name="proj")(out), deterministic)
+
+
+class Block(nn.Module):
+    cfg: MetaDTConfig
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic):
+        c = self.cfg
+        x = x + SelfAttention(c.d_model, c.n_heads, c.dropout, name="attn")(
+            nn.LayerNorm(name="ln_attn")(x), mask, deterministic)
+        h = nn.relu(nn.Dense(c.mlp_dim, name="mlp_in")(nn.LayerNorm(name="ln_mlp")(x)))
+        return x + nn.Dropout(c.dropout)(nn.Dense(c.d_model, name="mlp_out")(h), deterministic)
+
+
+class MetaDecisionTransformer(nn.Module):
+    cfg: MetaDTConfig
+    act_dim: int
+    max_timestep: int
+
+    def tokens_per_step(self) -> int:
+        return 4 if (self.cfg.use_context and self.cfg.z_layout == "token") else 3
+
+    @nn.compact
+    def __call__(self, main: Segment, prompt: Optional[Segment] = None,
+                 prompt_on: jax.Array | float = 1.0, deterministic: bool = True) -> jax.Array:
+        """One sample (vmap for a batch) -> predicted actions [K, act_dim] in [-1, 1].
+
+        `prompt_on` (0 or 1) masks the whole prompt: 0 is exactly the prompt-free model.
+        """
+        c = self.cfg
+        d = c.d_model
+        time = nn.Embed(self.max_timestep, d, name="embed_timestep")(main.timesteps)
+        rtg = nn.Dense(d, name="embed_rtg")(main.rtg[:, None]) + time
+        act = nn.Dense(d, name="embed_action")(main.actions) + time
+        if c.use_context and c.z_layout == "fused":
+            state_in = jnp.concatenate([nn.Dense(16, name="embed_obs_small")(main.obs), main.z],
+                                       -1)
+            streams = [rtg, nn.Dense(d, name="embed_obs")(state_in) + time, act]
+        else:
+            obs = nn.Dense(d, name="embed_obs")(main.obs) + time
+            streams = [rtg, obs, act]
+            if c.use_context:
+                streams = [nn.Dense(d, name="embed_z")(main.z) + time] + streams
+        state_slot = len(streams) - 2
+        tokens = interleave(*streams)                                # [tps * K, d]
+        key_mask = jnp.repeat(main.mask, len(streams))
+        n_prompt_tokens = 0
+        if c.use_prompt:
+            if prompt is None:
+                raise ValueError("this model was built with use_prompt=True: pass a prompt "
+                                 "(masked with prompt_on=0 when there is none)")
+            ptime = nn.Embed(self.max_timestep, d, name="prompt_embed_timestep")(
+                prompt.timesteps)
+            ptokens = interleave(nn.Dense(d, name="prompt_embed_rtg")(prompt.rtg[:, None]) + ptime,
+                                 nn.Dense(d, name="prompt_embed_obs")(prompt.obs) + ptime,
+                                 nn.Dense(d, name="prompt_embed_action")(prompt.actions) + ptime)
+            n_prompt_tokens = ptokens.shape[0]
+            tokens = jnp.concatenate([ptokens, tokens], 0)
+            key_mask = jnp.concatenate([jnp.repeat(prompt.mask * prompt_on, 3), key_mask])
+        x = nn.Dropout(c.dropout)(nn.LayerNorm(name="ln_embed")(tokens), deterministic)
+        mask = attention_mask(key_mask)
+        for i in range(c.n_layers):
+            x = Block(c, name=f"block_{i}")(x, mask, deterministic)
+        x = nn.LayerNorm(name="ln_final")(x)
+        main_out = x[n_prompt_tokens:].reshape(main.mask.shape[0], len(streams), d)
+        return jnp.tanh(nn.Dense(self.act_dim, name="action_head")(main_out[:, state_slot]))

@@ -1,0 +1,148 @@
+"""The CLI end to end on the smoke preset, stage reuse, and one clear error line for bad input."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from experiments.run import main
+from metadt_jax.config import resolve
+from metadt_jax.pipeline import dataset_path
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=cwd or ROOT,
+                          capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    cache, out = str(root / "cache"), str(root / "out")
+    proc = _cli("--env", "point_robot", "--preset", "smoke", "--out", out, "--cache", cache,
+                "--num-seeds", "2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return root, cache, out, proc
+
+
+def test_smoke_pipeline_writes_results(smoke_run):
+    _, _, out, proc = smoke_run
+    results = json.load(open(os.path.join(out, "results.json")))
+    for key in ("env", "mode", "dataset", "seed", "config", "test_return_mean",
+                "test_return_per_task", "train_return_mean", "stage_seconds"):
+        assert key in results
+    assert results["env"] == "point_robot" and results["mode"] == "zero_shot"
+    assert len(results["test_return_per_task"]) == 5 and results["seeds"] == [0, 1]
+    assert results["test_task_ids"] == [45, 46, 47, 48, 49]
+    assert set(results["stage_seconds"]) == {"datasets", "world_model", "meta_dt", "evaluation"}
+    assert -20 * 3 < results["test_return_mean"] < 0
+    assert json.load(open(os.path.join(out, "config.json")))["preset"] == "smoke"
+    assert "[sac]" in proc.stderr and "[meta_dt]" in proc.stderr   # progress lines
+
+
+def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
+    root, cache, _, _ = smoke_run
+    out = str(root / "few")
+    assert main(["--env", "point_robot", "--preset", "smoke", "--mode", "few_shot", "--out", out,
+                 "--cache", cache, "--num-seeds", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "[sac]" not in err and "[world_model]" not in err and "[meta_dt]" not in err
+    results = json.load(open(os.path.join(out, "results.json")))
+    assert results["mode"] == "few_shot" and len(results["test_episode_returns"][0][0]) == 2
+
+
+def _one_error_line(capsys, argv, match):
+    code = None
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) >= 1 and "Traceback" not in "\n".join(err)
+    assert match in err[-1], err
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--env", "point_robo"], "unknown env 'point_robo'; valid envs: point_robot"),
+    (["--env", "point_robot", "--mode", "one_shot"], "mode must be one of zero_shot, few_shot"),
+    (["--env", "point_robot", "--dataset", "random"], "dataset must be one of medium, expert"),
+    (["--env", "point_robot", "--algo", "bc"], "unknown algo 'bc'"),
+    (["--env", "point_robot", "--preset", "fast"], "unknown preset 'fast'"),
+    (["--env", "point_robot", "--seed", "x"], "--seed must be an integer"),
+    (["--env", "point_robot", "--set", "meta_dt.steps=-5"], "meta_dt.steps must be"),
+    (["--env", "point_robot", "--set", "meta_dt.prompt_len=9"], "meta_dt.prompt_len (k)"),
+    (["--env", "point_robot", "--set", "world_model.context_horizon=0"], "context_horizon"),
+    (["--env", "point_robot", "--set", "meta_dt.seq_len=0"], "meta_dt.seq_len (K)"),
+])
+def test_bad_input_one_clear_line(capsys, tmp_path, argv, match):
+    out = tmp_path / "out"
+    _one_error_line(capsys, argv + ["--out", str(out), "--cache", str(tmp_path / "c")], match)
+    assert not out.exists()
+
+
+def test_out_that_is_a_file(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(f),
+                             "--cache", str(tmp_path / "c")], "is a file")
+
+
+def _seed_cache_with(tmp_path, smoke_run, content_fn):
+    _, cache, _, _ = smoke_run
+    cfg = resolve("point_robot", "smoke")
+    bad_cache = tmp_path / "cache"
+    for t in ("medium", "expert", "mixed"):
+        src = dataset_path(cache, cfg, t)
+        dst = dataset_path(str(bad_cache), cfg, t)
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        data = open(src, "rb").read()
+        open(dst, "wb").write(content_fn(data) if t == "medium" else data)
+    return str(bad_cache)
+
+
+def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
+    cache = _seed_cache_with(tmp_path, smoke_run, lambda b: b[: len(b) // 2])
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
+                             "--cache", cache], "corrupt or truncated")
+    assert not out.exists()
+
+
+def test_dataset_of_another_env(capsys, tmp_path, smoke_run):
+    import zipfile
+    import io
+
+    def other_env(blob):
+        src = zipfile.ZipFile(io.BytesIO(blob))
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as dst:
+            for name in src.namelist():
+                data = src.read(name)
+                if name == "metadata.json":
+                    meta = json.loads(data)
+                    meta["env"] = "cheetah_vel"
+                    data = json.dumps(meta).encode()
+                dst.writestr(name, data)
+        return buf.getvalue()
+
+    cache = _seed_cache_with(tmp_path, smoke_run, other_env)
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
+                             "--cache", cache], "is for env 'cheetah_vel'")
+    assert not out.exists()
+
+
+def test_help_and_dry_run(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--env", "--mode", "--dataset", "--seed", "--preset", "--out", "--algo"):
+        assert flag in text
+    assert main(["--env", "point_robot", "--preset", "paper", "--dry-run"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["meta_dt"]["steps"] == 100000 and cfg["meta_dt"]["seq_len"] == 8

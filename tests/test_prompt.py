@@ -1,0 +1,37 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from metadt_jax.prompt import select_complementary_prompt, select_prompt_start, window_error_sums
+
+
+def test_window_sums_by_hand():
+    e = jnp.array([1.0, 0.0, 3.0, 2.0, 0.5])
+    np.testing.assert_allclose(window_error_sums(e, 2), [1.0, 3.0, 5.0, 2.5])
+    np.testing.assert_allclose(window_error_sums(e, 3), [4.0, 5.0, 5.5])
+    np.testing.assert_allclose(window_error_sums(e, 1), e)
+
+
+def test_complementary_window_is_argmax():
+    # The largest k=3 window error is at steps 4..6 (0.1 + 9 + 0.2), not at the single
+    # largest step alone neighbourhood 1..3 (4 + 0 + 0).
+    e = jnp.array([0.0, 4.0, 0.0, 0.0, 0.1, 9.0, 0.2, 0.0])
+    sums = window_error_sums(e, 3)
+    assert int(select_complementary_prompt(sums)) == 4
+    assert int(select_prompt_start(sums, jax.random.key(0), "argmax")) == 4
+
+
+def test_random_selection_is_not_the_argmax():
+    sums = window_error_sums(jnp.array([0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.0]), 2)
+    starts = jax.vmap(lambda k: select_prompt_start(sums, k, "random"))(
+        jax.random.split(jax.random.key(0), 200))
+    assert len(set(np.asarray(starts).tolist())) > 3
+    assert np.mean(np.asarray(starts) == int(select_complementary_prompt(sums))) < 0.5
+
+
+def test_proportional_selection_follows_error():
+    sums = jnp.array([1.0, 0.0, 3.0])
+    starts = np.asarray(jax.vmap(lambda k: select_prompt_start(sums, k, "proportional"))(
+        jax.random.split(jax.random.key(1), 4000)))
+    assert (starts == 1).sum() == 0
+    np.testing.assert_allclose((starts == 2).mean(), 0.75, atol=0.03)

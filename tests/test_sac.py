@@ -1,0 +1,52 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from metadt_jax.collect.build_datasets import select_medium
+from metadt_jax.collect.rollout import random_policy, rollout_episodes
+from metadt_jax.collect.sac import make_policy, make_sac
+from metadt_jax.config import SACConfig
+
+
+def test_select_medium_by_hand():
+    # random -10, expert 0: normalised = (s + 10) / 10
+    scores = np.array([[-10.0, -6.0, -5.5, -3.0, 0.0],     # 0.0 0.4 0.45 0.7 1.0
+                       [-10.0, -9.0, -2.0, -1.0, 0.0]])    # none in [1/3, 1/2]: nearest
+    ids, normalised = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2)
+    np.testing.assert_allclose(normalised[0], [0.0, 0.4, 0.45, 0.7, 1.0])
+    assert ids.tolist() == [1, 1]    # 0.4 is nearest 5/12 in range; task 1 falls back to 0.1
+
+
+def test_sac_vmapped_over_tasks_runs_and_checkpoints():
+    env = envs.make("point_robot")
+    cfg = SACConfig(total_steps=80, warmup_steps=20, save_every=20, hidden=16, batch_size=16)
+    init, run_segments = make_sac(env, cfg)
+    tasks = env.sample_tasks(jax.random.key(0), 3)
+    carry = jax.vmap(init)(jax.random.split(jax.random.key(1), 3), tasks)
+    carry, ckpts, returns = jax.jit(jax.vmap(run_segments, in_axes=(0, None)),
+                                    static_argnums=1)(carry, 4)
+    leaf = jax.tree.leaves(ckpts)[0]
+    assert leaf.shape[:2] == (3, 4)
+    assert int(carry.step[0]) == 80
+    finished = np.asarray(returns)[~np.isnan(np.asarray(returns))]
+    assert finished.size == 3 * 4                       # 80 steps = 4 episodes per task
+    # The policy changes after updates start.
+    first = jax.tree.map(lambda x: x[:, 0], ckpts)
+    last = jax.tree.map(lambda x: x[:, -1], ckpts)
+    assert not np.allclose(jax.tree.leaves(first)[0], jax.tree.leaves(last)[0])
+    # Rollouts of the stochastic policy: shapes [task, episode, T, dim], actions in bounds.
+    policy = make_policy(env, cfg)
+    traj = jax.vmap(lambda p, task, k: rollout_episodes(env, policy, p, task, k, 2))(
+        last, tasks, jax.random.split(jax.random.key(2), 3))
+    assert traj.observations.shape == (3, 2, 20, 2) and traj.rewards.shape == (3, 2, 20)
+    assert float(jnp.abs(traj.actions).max()) <= 0.1 + 1e-6
+    np.testing.assert_allclose(traj.next_observations[:, :, :-1], traj.observations[:, :, 1:])
+
+
+def test_random_policy_rollout_matches_reward_formula():
+    env = envs.make("point_robot")
+    task = {"goal": jnp.array([0.3, 0.3])}
+    traj = rollout_episodes(env, random_policy(env), None, task, jax.random.key(0), 2)
+    np.testing.assert_allclose(traj.rewards, -jnp.linalg.norm(traj.next_observations - 0.3,
+                                                              axis=-1), rtol=1e-5)

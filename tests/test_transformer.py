@@ -1,0 +1,106 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from metadt_jax.config import MetaDTConfig
+from metadt_jax.models.transformer import MetaDecisionTransformer, Segment, attention_mask, interleave
+from metadt_jax.train.meta_dt import dummy_inputs, masked_action_mse
+
+OBS, ACT, LATENT, T = 3, 2, 4, 20
+TINY = MetaDTConfig(seq_len=4, prompt_len=2, n_layers=2, d_model=16, mlp_dim=32, dropout=0.0)
+
+
+def _inputs(key, cfg):
+    ks = jax.random.split(key, 8)
+    K, k = cfg.seq_len, cfg.prompt_len
+    main = Segment(jax.random.normal(ks[0], (K,)), jax.random.normal(ks[1], (K, OBS)),
+                   jax.random.normal(ks[2], (K, ACT)), jnp.arange(K) + 3, jnp.ones(K),
+                   jax.random.normal(ks[3], (K, LATENT)))
+    prompt = Segment(jax.random.normal(ks[4], (k,)), jax.random.normal(ks[5], (k, OBS)),
+                     jax.random.normal(ks[6], (k, ACT)), jnp.arange(k) + 7, jnp.ones(k))
+    return main, prompt
+
+
+def _model(cfg):
+    model = MetaDecisionTransformer(cfg, ACT, T)
+    main, prompt = dummy_inputs(cfg, OBS, ACT, LATENT)
+    params = model.init(jax.random.key(0), main, prompt if cfg.use_prompt else None)
+    return model, params
+
+
+def test_interleave_order():
+    z, r, s, a = (jnp.full((3, 1), v) + jnp.arange(3)[:, None] * 10 for v in (1, 2, 3, 4))
+    out = interleave(z, r, s, a)[:, 0]
+    np.testing.assert_array_equal(out, [1, 2, 3, 4, 11, 12, 13, 14, 21, 22, 23, 24])
+
+
+def test_attention_mask_by_hand():
+    m = attention_mask(jnp.array([0.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(m, [[False, False, False], [False, True, False],
+                                      [False, True, True]])
+
+
+def test_token_count_3k_plus_4K():
+    cfg = TINY
+    model, params = _model(cfg)
+    main, prompt = _inputs(jax.random.key(1), cfg)
+    _, state = model.apply(params, main, prompt, capture_intermediates=True,
+                           mutable=["intermediates"])
+    ln = state["intermediates"]["ln_embed"]["__call__"][0]
+    assert ln.shape == (3 * cfg.prompt_len + 4 * cfg.seq_len, cfg.d_model)
+    fused = dataclasses.replace(cfg, z_layout="fused")
+    model_f, params_f = _model(fused)
+    _, state = model_f.apply(params_f, main, prompt, capture_intermediates=True,
+                             mutable=["intermediates"])
+    assert state["intermediates"]["ln_embed"]["__call__"][0].shape == (
+        3 * cfg.prompt_len + 3 * cfg.seq_len, cfg.d_model)
+
+
+@pytest.mark.parametrize("layout", ["token", "fused"])
+def test_causal_prediction_cannot_see_later_tokens(layout):
+    cfg = dataclasses.replace(TINY, z_layout=layout)
+    model, params = _model(cfg)
+    main, prompt = _inputs(jax.random.key(2), cfg)
+    out = model.apply(params, main, prompt)
+    # Change everything from step 2 on, and the action of step 1 (its token follows the state
+    # token that predicts it): predictions at steps 0 and 1 must not move.
+    changed = main._replace(obs=main.obs.at[2:].add(5.0), rtg=main.rtg.at[2:].add(5.0),
+                            actions=main.actions.at[1:].add(5.0), z=main.z.at[2:].add(5.0))
+    out2 = model.apply(params, changed, prompt)
+    np.testing.assert_allclose(out[:2], out2[:2], atol=1e-6)
+    assert not np.allclose(out[2:], out2[2:])
+
+
+def test_prompt_off_is_the_prompt_free_model():
+    model, params = _model(TINY)
+    main, prompt = _inputs(jax.random.key(3), TINY)
+    other = jax.tree.map(lambda x: x + 3.0 if x.dtype == jnp.float32 else x, prompt)
+    off1 = model.apply(params, main, prompt, 0.0)
+    off2 = model.apply(params, main, other, 0.0)
+    np.testing.assert_allclose(off1, off2, atol=1e-6)
+    on1, on2 = model.apply(params, main, prompt, 1.0), model.apply(params, main, other, 1.0)
+    assert not np.allclose(on1, on2)
+
+
+def test_without_context_z_is_ignored():
+    cfg = dataclasses.replace(TINY, use_context=False, use_prompt=False)
+    model, params = _model(cfg)
+    assert "embed_z" not in params["params"] and "prompt_embed_rtg" not in params["params"]
+    main, _ = _inputs(jax.random.key(4), cfg)
+    a = model.apply(params, main)
+    b = model.apply(params, main._replace(z=main.z + 10.0))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_padding_gives_finite_outputs_and_masked_loss():
+    model, params = _model(TINY)
+    main, prompt = _inputs(jax.random.key(5), TINY)
+    padded = main._replace(mask=jnp.array([0.0, 0.0, 1.0, 1.0]))
+    out = model.apply(params, padded, prompt, 0.0)
+    assert np.isfinite(np.asarray(out)).all()
+    target = jnp.zeros((1, 4, ACT))
+    pred = jnp.ones((1, 4, ACT)).at[0, :2].set(100.0)       # padded steps carry huge errors
+    np.testing.assert_allclose(masked_action_mse(pred, target, padded.mask[None]), 1.0)

@@ -1,0 +1,67 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from metadt_jax.config import WorldModelConfig
+from metadt_jax.data.sampling import all_contexts
+from metadt_jax.models.world_model import Prediction, prediction_error
+from metadt_jax.train.world_model import make_world_model_train
+
+CFG = WorldModelConfig(gru_hidden=16, decoder_hidden=32, batch_size=64, steps=200,
+                       valid_every=100, lr=3e-3)
+
+
+def _data(n_tasks=4, n_episodes=5, T=10, seed=0):
+    """Tiny reward-varying tasks: r = -|s' - g_task|."""
+    rng = np.random.default_rng(seed)
+    goals = rng.uniform(-1, 1, size=(n_tasks, 1, 1, 2))
+    act = rng.uniform(-0.1, 0.1, size=(n_tasks, n_episodes, T, 2))
+    nxt = np.cumsum(act, 2)
+    obs = nxt - act
+    rew = -np.linalg.norm(nxt - goals, axis=-1)
+    return {k: jnp.asarray(v, jnp.float32) for k, v in
+            dict(observations=obs, actions=act, rewards=rew, next_observations=nxt).items()}
+
+
+def test_prediction_error_by_hand():
+    pred = Prediction(jnp.array([1.0]), jnp.array([[1.0, 2.0]]))
+    err = prediction_error(CFG, pred, jnp.array([3.0]), jnp.array([[0.0, 0.0]]))
+    np.testing.assert_allclose(err, [4.0 + 1.0 + 4.0])
+    only_r = prediction_error(dataclasses.replace(CFG, decoders="reward"), pred, jnp.array([3.0]),
+                              jnp.array([[0.0, 0.0]]))
+    np.testing.assert_allclose(only_r, [4.0])
+
+
+def test_training_lowers_loss_and_scan_matches_loop():
+    data = _data()
+    trainer = make_world_model_train(CFG, 2)
+    state = trainer.init(jax.random.key(0), data)
+    indices = trainer.valid_indices(data)
+    before = float(trainer.valid_loss(state.params, data, indices))
+    run = jax.jit(trainer.run, static_argnums=2)
+    trained, _ = run(state, data, 200)
+    assert float(trainer.valid_loss(trained.params, data, indices)) < before
+    # One scan of 4 steps equals 4 scans of 1 step (the same pure step, the same keys).
+    a, _ = run(state, data, 4)
+    b = state
+    for _ in range(4):
+        b, _ = run(b, data, 1)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_validation_uses_held_out_episodes_of_given_tasks_only():
+    data = _data(n_episodes=10)
+    trainer = make_world_model_train(CFG, 2)
+    tasks, episodes, steps = (np.asarray(x) for x in trainer.valid_indices(data))
+    assert tasks.max() < 4 and episodes.min() == 9       # last 10% of the episodes
+    assert steps.max() < 10
+
+
+def test_encoder_is_zero_context_at_episode_start():
+    data = _data()
+    ctx = all_contexts(data["observations"][0, 0], data["actions"][0, 0],
+                       data["rewards"][0, 0], data["next_observations"][0, 0], 4)
+    assert float(jnp.abs(ctx.obs[0]).sum()) == 0.0 and float(jnp.abs(ctx.rewards[1, :3]).sum()) == 0
