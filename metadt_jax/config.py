@@ -136,7 +136,7 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
     "point_robot": {
         "paper": {
             "sac": dict(total_steps=2000, warmup_steps=100, save_every=40),
-            "world_model": dict(steps=20000),
+            "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=8, prompt_len=3, lr=1e-4, steps=100000),
         },
         "default": {
