@@ -56,7 +56,8 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool) -> OfflineD
     """Stage 1: SAC + rollouts for medium, expert and mixed, unless already on disk."""
     paths = {t: dataset_path(cache, cfg, t) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
-        datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress)
+        actors = os.path.join(os.path.dirname(paths["medium"]), "sac_actor_checkpoints")
+        datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress, actors)
         for name, path in paths.items():
             save_dataset(path, datasets[name])
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)

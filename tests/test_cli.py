@@ -146,3 +146,30 @@ def test_help_and_dry_run(capsys):
     assert main(["--env", "point_robot", "--preset", "paper", "--dry-run"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["meta_dt"]["steps"] == 100000 and cfg["meta_dt"]["seq_len"] == 8
+
+
+def test_test_task_data_never_reaches_training(tmp_path, smoke_run):
+    """Poison every test-task array of the dataset: world model, transformer, target return,
+    normalisation and hence every reported number stay bit-identical (fresh cache, retrained)."""
+    import numpy as np
+    from metadt_jax.data.dataset import ARRAY_NAMES, load_dataset, make_dataset, save_dataset
+    from metadt_jax.pipeline import run
+    import envs
+    _, cache, out, _ = smoke_run
+    cfg = resolve("point_robot", "smoke", num_seeds=2)
+    env = envs.make("point_robot")
+    fresh = str(tmp_path / "cache")
+    for t in ("medium", "expert", "mixed"):
+        ds = load_dataset(dataset_path(cache, cfg, t))
+        arrays = {n: np.array(getattr(ds, n)) for n in ARRAY_NAMES}
+        for n in ("observations", "actions", "rewards", "next_observations"):
+            arrays[n][ds.test_ids] = 123.0
+        meta = ds.metadata
+        poisoned = make_dataset(arrays, env=env, dataset_type=t, split_json=meta["split"],
+                                generator=meta["generator"], extra={"sac": meta["sac"]})
+        save_dataset(dataset_path(fresh, cfg, t), poisoned)
+    results = run(cfg, str(tmp_path / "out"), cache=fresh, progress=False)
+    reference = json.load(open(os.path.join(out, "results.json")))
+    assert results["test_return_per_seed"] == reference["test_return_per_seed"]
+    assert results["target_return"] == reference["target_return"]
+    assert results["train_return_per_seed"] == reference["train_return_per_seed"]

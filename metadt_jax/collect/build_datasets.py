@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import Env, TaskSplit
+from metadt_jax.checkpoint import save_params
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
@@ -85,8 +86,10 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
 
 
 def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
-                     progress: bool = True) -> Dict[str, OfflineDataset]:
-    """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets."""
+                     progress: bool = True, checkpoint_dir: str | None = None
+                     ) -> Dict[str, OfflineDataset]:
+    """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets.
+    With `checkpoint_dir`, the actor checkpoints ([task, n_ckpt, ...]) are saved there."""
     key = jax.random.key(data_cfg.seed)
     k_sac, k_score, k_random, k_medium, k_expert = jax.random.split(key, 5)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
@@ -94,6 +97,9 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     t0 = time.perf_counter()
     checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, progress)
     t_sac = time.perf_counter() - t0
+    if checkpoint_dir is not None:
+        save_params(checkpoint_dir, checkpoints, {"config_hash": stage_hash(sac_cfg, data_cfg),
+                                                  "save_every": sac_cfg.save_every})
     scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score)
     r_random = random_returns(env, tasks, k_random)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
