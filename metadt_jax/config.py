@@ -142,9 +142,9 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
         "default": {
             "sac": dict(total_steps=2000, warmup_steps=100, save_every=40, hidden=64,
                         batch_size=64),
-            "world_model": dict(steps=4000, valid_every=500),
-            "meta_dt": dict(seq_len=8, prompt_len=3, lr=3e-4, steps=4000, warmup_steps=1000,
-                            d_model=64, mlp_dim=256, log_every=250),
+            "world_model": dict(steps=4000, valid_every=500, batch_size=512, lr=3e-3),
+            "meta_dt": dict(seq_len=8, prompt_len=3, lr=3e-4, steps=5000, warmup_steps=1000,
+                            d_model=64, mlp_dim=256, batch_size=64, log_every=250),
         },
         "smoke": {
             "sac": dict(total_steps=400, warmup_steps=100, save_every=40, hidden=32,
