@@ -72,10 +72,6 @@ def parse_overrides(items) -> dict:
     return overrides
 
 
-class _Parser(argparse.ArgumentParser):
-    pass
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     # argparse's own usage errors already print one line and exit 2.

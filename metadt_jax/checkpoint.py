@@ -10,7 +10,6 @@ import json
 import os
 import shutil
 
-import jax
 import orbax.checkpoint as ocp
 
 from metadt_jax.errors import CheckpointError

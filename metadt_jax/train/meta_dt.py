@@ -12,7 +12,6 @@ from typing import Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from metadt_jax.config import MetaDTConfig, WorldModelConfig
