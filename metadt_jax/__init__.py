@@ -1,0 +1,19 @@
+"""metadt-jax: Meta-DT in JAX. The functional API; the CLI (experiments/run.py) is a thin layer
+over `run`."""
+from metadt_jax.collect.build_datasets import collect_datasets
+from metadt_jax.config import ALGOS, RunConfig, resolve
+from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
+from metadt_jax.errors import USER_ERRORS, MetaDTError
+from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
+from metadt_jax.pipeline import run, train_transformers, train_world_models
+from metadt_jax.prompt import select_complementary_prompt, select_prompt_start, window_error_sums
+from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
+from metadt_jax.train.world_model import make_world_model_train
+
+__all__ = [
+    "ALGOS", "MetaDTError", "OfflineDataset", "PolicyParams", "RunConfig", "USER_ERRORS",
+    "collect_datasets", "few_shot_score", "load_dataset", "make_evaluator", "make_meta_dt_train",
+    "make_world_model_train", "prepare_training_data", "resolve", "run", "save_dataset",
+    "select_complementary_prompt", "select_prompt_start", "train_transformers",
+    "train_world_models", "window_error_sums",
+]
