@@ -1,0 +1,212 @@
+"""Multi-task MuJoCo locomotion on MJX (paper App. B.1; formulas from the original code).
+
+Reward-parameterised tasks (`cheetah_vel`, `cheetah_dir`, `ant_dir`) pass the task parameter
+to the reward as data. Dynamics-parameterised tasks (`hopper_param`, `walker_param`) carry
+their own body_mass, body_inertia, geom_friction and dof_damping; `step` swaps those leaves
+into the shared `mjx.Model`, so under `vmap` one compiled program steps many physical systems
+(only these leaves are batched: `task_in_axes`). MJX does not recompute derived quantities
+(e.g. body_invweight0) from edited masses, and neither did the original (mujoco-py setters);
+the CPU parity model `mj_model_for_task` is edited the same way.
+
+Models: gymnasium's copies of the standard gym models (half_cheetah, ant, hopper, walker2d),
+loaded as they are except hopper/walker's timestep, 0.004 as in the original's
+rand_param_envs (gymnasium: 0.002).
+"""
+from __future__ import annotations
+
+import os
+from typing import Dict
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.base import Env, State
+
+
+def gym_model_path(name: str) -> str:
+    import gymnasium
+    return os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", name)
+
+
+class MJXLocomotion(Env):
+    """Shared machinery: model loading, reset noise, frame-skipped MJX stepping."""
+    xml: str
+    frame_skip: int
+    timestep: float | None = None      # None: the model file's own
+    uniform_qvel_noise: bool = False   # hopper/walker: qvel noise U(±scale); else scale·N(0, 1)
+    reset_noise: float = 0.1
+    action_high = 1.0
+
+    def __init__(self):
+        model = mujoco.MjModel.from_xml_path(gym_model_path(self.xml))
+        if self.timestep is not None:
+            model.opt.timestep = self.timestep
+        self.mj_model = model
+        self.mjx_model = mjx.put_model(model)
+        self.dt = model.opt.timestep * self.frame_skip
+        self.init_qpos = jnp.asarray(model.qpos0)
+        self.init_qvel = jnp.zeros(model.nv)
+
+    # Per-task model leaves (none for reward-parameterised tasks).
+    def task_model(self, task) -> mjx.Model:
+        return self.mjx_model
+
+    def reset(self, key, task):
+        k_pos, k_vel = jax.random.split(key)
+        n = self.reset_noise
+        qpos = self.init_qpos + jax.random.uniform(k_pos, self.init_qpos.shape, minval=-n,
+                                                   maxval=n)
+        if self.uniform_qvel_noise:
+            qvel = self.init_qvel + jax.random.uniform(k_vel, self.init_qvel.shape, minval=-n,
+                                                       maxval=n)
+        else:
+            qvel = self.init_qvel + n * jax.random.normal(k_vel, self.init_qvel.shape)
+        model = self.task_model(task)
+        data = mjx.forward(model, mjx.make_data(model).replace(qpos=qpos, qvel=qvel))
+        return State(obs=self.observe(data), reward=jnp.zeros(()), done=jnp.array(False),
+                     t=jnp.zeros((), jnp.int32), physics=data, task=task)
+
+    def step(self, state, action):
+        model = self.task_model(state.task)
+        action = jnp.clip(action, -self.action_high, self.action_high)
+        before = state.physics
+        data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(model, d),
+                                 before.replace(ctrl=action))
+        reward = self.reward(before, data, action, state.task)
+        t = state.t + 1
+        return State(obs=self.observe(data), reward=reward, done=t >= self.episode_len, t=t,
+                     physics=data, task=state.task)
+
+    def x_velocity(self, before, after):
+        return (after.qpos[0] - before.qpos[0]) / self.dt
+
+    def observe(self, data) -> jax.Array:
+        raise NotImplementedError
+
+    def reward(self, before, after, action, task) -> jax.Array:
+        raise NotImplementedError
+
+
+class CheetahBase(MJXLocomotion):
+    xml = "half_cheetah.xml"
+    frame_skip = 5
+    obs_dim, act_dim, episode_len = 20, 6, 200
+
+    def __init__(self):
+        super().__init__()
+        self.torso = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+
+    def observe(self, data):
+        # qpos[1:] (8), qvel (9), torso position (3: gym's get_body_com = data.xpos)
+        return jnp.concatenate([data.qpos[1:], data.qvel, data.xpos[self.torso]])
+
+
+class CheetahVel(CheetahBase):
+    name = "cheetah_vel"
+    n_train_tasks, n_test_tasks = 45, 5
+
+    def sample_tasks(self, key, n):
+        return {"velocity": jax.random.uniform(key, (n,), minval=0.075, maxval=3.0)}
+
+    def reward(self, before, after, action, task):
+        return -jnp.abs(self.x_velocity(before, after) - task["velocity"]) - \
+            0.05 * jnp.sum(jnp.square(action))
+
+
+class CheetahDir(CheetahBase):
+    name = "cheetah_dir"
+    n_train_tasks, n_test_tasks = 2, 2
+
+    def sample_tasks(self, key, n):
+        del key  # the two directions, alternating: train (+1, -1), test (+1, -1)
+        return {"direction": jnp.where(jnp.arange(n) % 2 == 0, 1.0, -1.0)}
+
+    def reward(self, before, after, action, task):
+        return task["direction"] * self.x_velocity(before, after) - \
+            0.05 * jnp.sum(jnp.square(action))
+
+
+class AntDir(MJXLocomotion):
+    name = "ant_dir"
+    xml = "ant.xml"
+    frame_skip = 5
+    obs_dim, act_dim, episode_len = 27, 8, 200
+    n_train_tasks, n_test_tasks = 45, 5
+
+    def __init__(self, contact_cost_weight: float = 0.0, max_angle: float = 2 * np.pi):
+        """contact_cost_weight: the gym term 5e-4·Σclip(cfrc_ext, -1, 1)² read zeros in the
+        original, so its default is 0 here; > 0 computes it (mjx.rne_postconstraint).
+        max_angle: directions U[0, max_angle) (the OOD split trains on [0, 1.5π])."""
+        super().__init__()
+        self.contact_cost_weight, self.max_angle = contact_cost_weight, max_angle
+
+    def sample_tasks(self, key, n):
+        return {"angle": jax.random.uniform(key, (n,), minval=0.0, maxval=self.max_angle)}
+
+    def observe(self, data):
+        return jnp.concatenate([data.qpos[2:], data.qvel])   # 13 + 14
+
+    def reward(self, before, after, action, task):
+        velocity = (after.qpos[:2] - before.qpos[:2]) / self.dt
+        direction = jnp.stack([jnp.cos(task["angle"]), jnp.sin(task["angle"])])
+        reward = velocity @ direction - 0.5 * jnp.sum(jnp.square(action)) + 1.0
+        if self.contact_cost_weight > 0:
+            cfrc = mjx.rne_postconstraint(self.mjx_model, after).cfrc_ext
+            reward -= self.contact_cost_weight * jnp.sum(jnp.square(jnp.clip(cfrc, -1, 1)))
+        return reward
+
+
+PARAM_FIELDS = {"body_mass": 1.5, "body_inertia": 1.5, "geom_friction": 1.5, "dof_damping": 1.3}
+
+
+class ParamBase(MJXLocomotion):
+    """Hopper/Walker with per-task physics: every element of body_mass, body_inertia and
+    geom_friction times 1.5^u, of dof_damping times 1.3^u, u ~ U[-3, 3] per element."""
+    frame_skip = 4
+    timestep = 0.004
+    uniform_qvel_noise = True
+    reset_noise = 0.005
+    episode_len = 200
+    n_train_tasks, n_test_tasks = 45, 5
+    task_in_axes = {field: 0 for field in PARAM_FIELDS}
+
+    def sample_tasks(self, key, n):
+        keys = jax.random.split(key, len(PARAM_FIELDS))
+        tasks = {}
+        for k, (field, base) in zip(keys, PARAM_FIELDS.items()):
+            value = jnp.asarray(getattr(self.mj_model, field))
+            u = jax.random.uniform(k, (n,) + value.shape, minval=-3.0, maxval=3.0)
+            tasks[field] = value * base ** u
+        return tasks
+
+    def task_model(self, task):
+        return self.mjx_model.replace(**task)
+
+    def mj_model_for_task(self, task: Dict[str, np.ndarray]) -> mujoco.MjModel:
+        """A CPU MjModel with this task's parameters, edited as the MJX model is."""
+        model = mujoco.MjModel.from_xml_path(gym_model_path(self.xml))
+        model.opt.timestep = self.timestep
+        for field, value in task.items():
+            getattr(model, field)[:] = np.asarray(value)
+        return model
+
+    def observe(self, data):
+        return jnp.concatenate([data.qpos[1:], jnp.clip(data.qvel, -10.0, 10.0)])
+
+    def reward(self, before, after, action, task):
+        return self.x_velocity(before, after) + 1.0 - 1e-3 * jnp.sum(jnp.square(action))
+
+
+class HopperParam(ParamBase):
+    name = "hopper_param"
+    xml = "hopper.xml"
+    obs_dim, act_dim = 11, 3
+
+
+class WalkerParam(ParamBase):
+    name = "walker_param"
+    xml = "walker2d.xml"
+    obs_dim, act_dim = 17, 6

@@ -1,0 +1,94 @@
+"""Env-stepping throughput: the project's vmapped env rollout against raw `mjx.step` at the
+same batch, as JSON lines and a summary table.
+
+    python -m experiments.bench_envs [--envs cheetah_vel,ant_dir,...] [--batches 1024,8192]
+                                     [--steps 50] [--repeats 3]
+
+An env step is `frame_skip` physics steps. Raw MJX steps one shared model with random controls;
+the project's rollout steps `env.step` with per-task parameters (and per-task physics for
+hopper/walker) and computes observations and rewards.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def _time(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))           # compile and warm up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_env(name: str, batch: int, steps: int, repeats: int) -> dict:
+    import envs
+    from mujoco import mjx
+    env = envs.make(name)
+    keys = jax.random.split(jax.random.key(0), batch)
+    tasks = env.sample_tasks(jax.random.key(1), batch)
+    states = jax.jit(jax.vmap(env.reset))(keys, tasks)
+
+    def project(states, key):
+        def step(states, k):
+            actions = jax.random.uniform(k, (batch, env.act_dim), minval=-1.0, maxval=1.0)
+            nxt = jax.vmap(env.step)(states, actions)
+            return nxt, nxt.reward.sum()
+        return jax.lax.scan(step, states, jax.random.split(key, steps))[1]
+
+    def raw(data, key):
+        def step(data, k):
+            ctrl = jax.random.uniform(k, (batch, env.act_dim), minval=-1.0, maxval=1.0)
+            data = data.replace(ctrl=ctrl)
+            for _ in range(env.frame_skip):
+                data = jax.vmap(mjx.step, in_axes=(None, 0))(env.mjx_model, data)
+            return data, data.qpos[:, 0].sum()
+        return jax.lax.scan(step, data, jax.random.split(key, steps))[1]
+
+    t_project = _time(jax.jit(project), states, jax.random.key(2), repeats=repeats)
+    t_raw = _time(jax.jit(raw), states.physics, jax.random.key(2), repeats=repeats)
+    n = batch * steps
+    return {"env": name, "batch": batch, "steps": steps, "project_steps_per_s": n / t_project,
+            "raw_mjx_steps_per_s": n / t_raw, "ratio": t_raw / t_project,
+            "device": jax.devices()[0].device_kind}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_envs", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default="cheetah_vel,cheetah_dir,ant_dir,hopper_param,walker_param")
+    p.add_argument("--batches", default="1024,8192")
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    from envs import ENVS, UnknownNameError
+    try:
+        names = [ENVS.check(n) for n in args.envs.split(",")]
+        batches = [int(b) for b in args.batches.split(",")]
+    except (UnknownNameError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    rows = []
+    for name in names:
+        for batch in batches:
+            row = bench_env(name, batch, args.steps, args.repeats)
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    print(f"\n| env | batch | project env steps/s | raw mjx env steps/s | ratio | device |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['env']} | {r['batch']} | {r['project_steps_per_s']:,.0f} | "
+              f"{r['raw_mjx_steps_per_s']:,.0f} | {r['ratio']:.2f} | {r['device']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
