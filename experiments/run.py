@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
                    help="override one config value, e.g. --set meta_dt.steps=2000 (repeatable; "
                         "stages: sac, data, world_model, meta_dt, eval)")
+    p.add_argument("--checkpoint-every", default="30", metavar="SECONDS",
+                   help="save the state of long stages this often, so a killed run resumes "
+                        "when restarted with the same command (default 30)")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -80,6 +83,13 @@ def main(argv=None) -> int:
     from metadt_jax.errors import USER_ERRORS
     try:
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
+        try:
+            checkpoint_every = float(args.checkpoint_every)
+        except ValueError:
+            raise UsageError(f"--checkpoint-every must be a number of seconds; got "
+                             f"{args.checkpoint_every!r}") from None
+        if not checkpoint_every >= 0:
+            raise UsageError(f"--checkpoint-every must be >= 0 seconds; got {checkpoint_every}")
         cfg = resolve(args.env, args.preset, algo=args.algo, mode=args.mode,
                       dataset=args.dataset, seed=seed, num_seeds=num_seeds,
                       overrides=parse_overrides(args.set))
@@ -89,7 +99,8 @@ def main(argv=None) -> int:
         out = args.out or os.path.join(
             "runs", f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed{cfg.seed}")
         from metadt_jax.pipeline import run
-        results = run(cfg, out, cache=args.cache, progress=not args.quiet)
+        results = run(cfg, out, cache=args.cache, progress=not args.quiet,
+                      checkpoint_every_s=checkpoint_every)
     except (UsageError, *USER_ERRORS) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

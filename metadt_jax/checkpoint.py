@@ -1,28 +1,42 @@
-"""Orbax checkpoints of parameter pytrees, with a sidecar naming the config they belong to.
+"""Orbax checkpoints of pytrees, with a sidecar naming the config they belong to.
 
-A checkpoint directory holds `params/` (orbax, written to a temporary name and renamed by
-orbax, so a half-written one is never taken as valid) and `meta.json` (written atomically,
-last): a directory without `meta.json` is an unfinished save and is ignored.
+A checkpoint directory holds `tree/` (orbax, written to a temporary name and renamed by orbax,
+so a half-written one is never taken as valid) and `meta.json` (written atomically, last): a
+directory without `meta.json` is an unfinished save and is ignored. Typed PRNG keys are stored
+as their key data and rewrapped on restore.
+
+Long stages save their whole training state to `<final>.partial` at intervals
+(`save_tree(..., meta={"done": n})`) and resume from it when restarted with the same command.
 """
 from __future__ import annotations
 
 import json
 import os
 import shutil
+from typing import Any, Optional, Tuple
 
+import jax
 import orbax.checkpoint as ocp
 
 from metadt_jax.errors import CheckpointError
 from metadt_jax.io import write_json
 
 
-def save_params(directory: str, params, meta: dict) -> None:
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _unwrap_keys(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def save_tree(directory: str, tree, meta: dict) -> None:
     directory = os.path.abspath(directory)
     if os.path.exists(directory):
         shutil.rmtree(directory)
     os.makedirs(directory)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(os.path.join(directory, "params"), params)
+    checkpointer.save(os.path.join(directory, "tree"), _unwrap_keys(tree))
     checkpointer.wait_until_finished()
     write_json(os.path.join(directory, "meta.json"), meta)
 
@@ -31,9 +45,9 @@ def has_checkpoint(directory: str) -> bool:
     return os.path.isfile(os.path.join(directory, "meta.json"))
 
 
-def load_params(directory: str, target, expected_hash: str):
-    """Restores params shaped like `target` (arrays or ShapeDtypeStructs); raises CheckpointError if the checkpoint was made
-    for another config or cannot be read."""
+def load_tree(directory: str, target, expected_hash: str) -> Tuple[Any, dict]:
+    """Restores a tree shaped like `target` (arrays or ShapeDtypeStructs, keys included) and
+    its meta; raises CheckpointError if it was made for another config or cannot be read."""
     directory = os.path.abspath(directory)
     try:
         with open(os.path.join(directory, "meta.json")) as f:
@@ -43,8 +57,26 @@ def load_params(directory: str, target, expected_hash: str):
     if meta.get("config_hash") != expected_hash:
         raise CheckpointError(f"checkpoint {directory} was made for config "
                               f"{meta.get('config_hash')!r}, this run has {expected_hash!r}")
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape + (2,), "uint32") if _is_key(x)
+        else jax.ShapeDtypeStruct(x.shape, x.dtype), target)
     try:
-        return ocp.StandardCheckpointer().restore(os.path.join(directory, "params"), target)
+        raw = ocp.StandardCheckpointer().restore(os.path.join(directory, "tree"), abstract)
     except Exception as err:  # orbax raises many types for a damaged or mismatched tree
         raise CheckpointError(f"checkpoint {directory} cannot be restored for this config "
                               f"({type(err).__name__}: {str(err)[:160]})") from None
+    tree = jax.tree.map(lambda t, x: jax.random.wrap_key_data(x) if _is_key(t) else x,
+                        target, raw)
+    return tree, meta
+
+
+def load_partial(directory: str, target, expected_hash: str) -> Optional[Tuple[Any, dict]]:
+    """The saved training state of an interrupted stage, or None if there is none."""
+    if not has_checkpoint(directory):
+        return None
+    return load_tree(directory, target, expected_hash)
+
+
+def remove(directory: str) -> None:
+    if os.path.exists(directory):
+        shutil.rmtree(directory)

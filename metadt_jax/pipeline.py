@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from metadt_jax.checkpoint import has_checkpoint, load_params, save_params
+from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import collect_datasets
 from metadt_jax.config import RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
@@ -23,7 +23,7 @@ from metadt_jax.data.sampling import state_normalizer, target_return
 from metadt_jax.errors import ConfigError, NonFiniteError
 from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
 from metadt_jax.io import write_json
-from metadt_jax.progress import Progress
+from metadt_jax.resumable import run_resumable
 from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
 from metadt_jax.train.world_model import make_world_model_train
 
@@ -52,12 +52,14 @@ def dataset_path(cache: str, cfg: RunConfig, dataset_type: str) -> str:
                         f"{dataset_type}.npz")
 
 
-def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool) -> OfflineDataset:
+def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
+                    checkpoint_every_s: float = 30.0) -> OfflineDataset:
     """Stage 1: SAC + rollouts for medium, expert and mixed, unless already on disk."""
     paths = {t: dataset_path(cache, cfg, t) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
         actors = os.path.join(os.path.dirname(paths["medium"]), "sac_actor_checkpoints")
-        datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress, actors)
+        datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress, actors,
+                                    checkpoint_every_s)
         for name, path in paths.items():
             save_dataset(path, datasets[name])
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
@@ -77,8 +79,10 @@ def _select(better, new, old):
 
 
 def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
-                       seeds: List[int], progress: bool):
-    """Alg. 1 for every seed at once; keeps each seed's best validation checkpoint."""
+                       seeds: List[int], progress: bool, partial_dir: str | None = None,
+                       config_hash: str = "", checkpoint_every_s: float = 30.0):
+    """Alg. 1 for every seed at once; keeps each seed's best validation parameters.
+    Returns (best params [S, ...], best validation loss [S])."""
     wcfg = cfg.world_model
     trainer = make_world_model_train(wcfg, env.obs_dim)
     state = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(seed_keys(seeds, _WM_KEY),
@@ -88,34 +92,48 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
     valid = jax.jit(jax.vmap(trainer.valid_loss, in_axes=(0, None, None)))
     indices = trainer.valid_indices(train_data)
     best_params = jax.tree.map(jnp.copy, state.params)   # `run` donates state.params
-    best_loss = np.full(len(seeds), np.inf)
-    bar = Progress("world_model", wcfg.steps, "steps", progress)
-    for done in range(wcfg.valid_every, wcfg.steps + 1, wcfg.valid_every):
-        state, loss = run(state, train_data, wcfg.valid_every)
-        v = np.asarray(valid(state.params, train_data, indices))
-        _check_finite("world_model", done, np.concatenate([np.asarray(loss), v]))
+    best_loss = jnp.full(len(seeds), jnp.inf)
+
+    def advance(carry, done, n):
+        state, best_params, best_loss = carry
+        state, loss = run(state, train_data, n)
+        v = valid(state.params, train_data, indices)
+        _check_finite("world_model", done + n, np.concatenate([np.asarray(loss), np.asarray(v)]))
         better = v < best_loss
-        best_params = _select(jnp.asarray(better), state.params, best_params)
-        best_loss = np.where(better, v, best_loss)
-        bar.update(done, train_loss=float(np.mean(loss)), valid_loss=float(np.mean(v)))
-    return best_params, best_loss
+        carry = (state, _select(better, state.params, best_params), jnp.where(better, v, best_loss))
+        return carry, {"train_loss": float(np.mean(loss)), "valid_loss": float(np.mean(v))}
+
+    _, best_params, best_loss = run_resumable(
+        "world_model", wcfg.steps, wcfg.valid_every, (state, best_params, best_loss), advance,
+        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
+        checkpoint_every_s=checkpoint_every_s)
+    return best_params, np.asarray(best_loss)
 
 
-def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int], progress: bool):
-    """Alg. 2 for every seed at once: dt_data has a leading seed axis."""
+def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int], progress: bool,
+                       partial_dir: str | None = None, config_hash: str = "",
+                       checkpoint_every_s: float = 30.0):
+    """Alg. 2 for every seed at once: dt_data has a leading seed axis. Returns (params
+    [S, ...], mean loss of every log interval [n_logs, S])."""
     mcfg = cfg.meta_dt
-    model, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
-                                          cfg.world_model.latent_dim, env.episode_len)
+    _, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
+                                      cfg.world_model.latent_dim, env.episode_len)
     state = jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY))
     run = jax.jit(jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0)
-    bar = Progress(cfg.algo, mcfg.steps, "steps", progress)
-    losses = []
-    for done in range(mcfg.log_every, mcfg.steps + 1, mcfg.log_every):
-        state, loss = run(state, dt_data, mcfg.log_every)
-        _check_finite(cfg.algo, done, loss)
-        losses.append(np.asarray(loss).tolist())
-        bar.update(done, loss=float(np.mean(loss)))
-    return model, state.params, losses
+    losses = jnp.full((mcfg.steps // mcfg.log_every, len(seeds)), jnp.nan)
+
+    def advance(carry, done, n):
+        state, losses = carry
+        state, loss = run(state, dt_data, n)
+        _check_finite(cfg.algo, done + n, loss)
+        return (state, losses.at[done // mcfg.log_every].set(loss)), \
+            {"loss": float(np.mean(loss))}
+
+    state, losses = run_resumable(
+        cfg.algo, mcfg.steps, mcfg.log_every, (state, losses), advance,
+        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
+        checkpoint_every_s=checkpoint_every_s)
+    return state.params, np.asarray(losses)
 
 
 def needs_world_model(cfg: RunConfig) -> bool:
@@ -123,15 +141,18 @@ def needs_world_model(cfg: RunConfig) -> bool:
     return m.use_context or (m.use_prompt and m.prompt_selection != "random")
 
 
-def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True) -> dict:
-    """Runs every stage of `cfg` that has no saved output yet and writes out_dir/results.json."""
+def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True,
+        checkpoint_every_s: float = 30.0) -> dict:
+    """Runs every stage of `cfg` that has no saved output yet and writes out_dir/results.json.
+    Long stages save their state every `checkpoint_every_s` seconds; rerunning after a kill
+    continues from there."""
     check_output_dir(out_dir)
     env = envs.make(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
     seconds: Dict[str, float] = {}
 
     t0 = time.perf_counter()
-    dataset = ensure_datasets(cfg, env, cache, progress)
+    dataset = ensure_datasets(cfg, env, cache, progress, checkpoint_every_s)
     seconds["datasets"] = time.perf_counter() - t0
     train_ids, test_ids = dataset.train_ids, dataset.test_ids
     train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
@@ -150,11 +171,14 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         wm_target = jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, train_data).params),
                                    seed_keys(seeds, _WM_KEY))
         if has_checkpoint(wm_dir):
-            wm_params = load_params(wm_dir, wm_target, wm_hash)
+            wm_params, _ = load_tree(wm_dir, wm_target, wm_hash)
         else:
-            wm_params, best = train_world_models(cfg, env, train_data, seeds, progress)
-            save_params(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
-                                            "seeds": seeds})
+            wm_params, best = train_world_models(cfg, env, train_data, seeds, progress,
+                                                 wm_dir + ".partial", wm_hash,
+                                                 checkpoint_every_s)
+            save_tree(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
+                                          "seeds": seeds})
+            remove(wm_dir + ".partial")
     else:
         wm_params = None
     seconds["world_model"] = time.perf_counter() - t0
@@ -168,17 +192,21 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     dt_model, dt_init, _ = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
                                               cfg.world_model.latent_dim, env.episode_len)
     dt_target = jax.eval_shape(jax.vmap(lambda k: dt_init(k).params), seed_keys(seeds, _DT_KEY))
-    losses = None
     if has_checkpoint(dt_dir):
-        dt_params = load_params(dt_dir, dt_target, dt_hash)
+        dt_params, dt_meta = load_tree(dt_dir, dt_target, dt_hash)
+        losses = dt_meta["loss_curve"]
     else:
         if wm_params is None:   # no world model: one copy of the data for every seed
             dt_data = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(seeds),) + x.shape),
                                    jax.jit(lambda d: prepare(None, d))(train_data))
         else:
             dt_data = jax.jit(jax.vmap(prepare, in_axes=(0, None)))(wm_params, train_data)
-        dt_model, dt_params, losses = train_transformers(cfg, env, dt_data, seeds, progress)
-        save_params(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds})
+        dt_params, losses = train_transformers(cfg, env, dt_data, seeds, progress,
+                                               dt_dir + ".partial", dt_hash, checkpoint_every_s)
+        losses = losses.tolist()
+        save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
+                                      "loss_curve": losses})
+        remove(dt_dir + ".partial")
     seconds["meta_dt"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

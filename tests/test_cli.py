@@ -67,7 +67,9 @@ def _one_error_line(capsys, argv, match):
 
 
 @pytest.mark.parametrize("argv,match", [
-    (["--env", "point_robo"], "unknown env 'point_robo'; valid envs: point_robot"),
+    (["--env", "point_robo"],
+     "unknown env 'point_robo'; valid envs: ant_dir, cheetah_dir, cheetah_vel, hopper_param, "
+     "point_robot, walker_param"),
     (["--env", "point_robot", "--mode", "one_shot"], "mode must be one of zero_shot, few_shot"),
     (["--env", "point_robot", "--dataset", "random"], "dataset must be one of medium, expert"),
     (["--env", "point_robot", "--algo", "bc"], "unknown algo 'bc'"),
@@ -173,3 +175,46 @@ def test_test_task_data_never_reaches_training(tmp_path, smoke_run):
     assert results["test_return_per_seed"] == reference["test_return_per_seed"]
     assert results["target_return"] == reference["target_return"]
     assert results["train_return_per_seed"] == reference["train_return_per_seed"]
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
+    """SIGKILL a run in the middle of transformer training, rerun the same command: it resumes
+    from the partial checkpoint and ends with the same numbers as an uninterrupted run."""
+    import shutil
+    import signal
+    import time
+    _, cache, _, _ = smoke_run
+    args = ["--env", "point_robot", "--preset", "smoke", "--quiet", "--checkpoint-every", "0",
+            "--set", "meta_dt.steps=1500"]
+
+    def fresh_cache(name):   # datasets reused, models trained anew
+        dst = tmp_path / name
+        shutil.copytree(os.path.join(cache, "datasets"), dst / "datasets")
+        return str(dst)
+
+    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", fresh_cache("c1"))
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    cache2 = fresh_cache("c2")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args, "--out",
+                             str(tmp_path / "resumed"), "--cache", cache2], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 600
+    partial = None
+    while time.time() < deadline and partial is None:
+        for root, dirs, files in os.walk(cache2):
+            if root.endswith(".partial") and "transformer" in root and "meta.json" in files:
+                partial = root
+        time.sleep(0.2)
+    assert partial is not None, "no partial checkpoint appeared"
+    done_at_kill = json.load(open(os.path.join(partial, "meta.json")))["done"]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "resumed" / "results.json").exists()
+    resumed = _cli(*args, "--out", str(tmp_path / "resumed"), "--cache", cache2)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert 0 < done_at_kill < 1500
+    a = json.load(open(tmp_path / "ref" / "results.json"))
+    b = json.load(open(tmp_path / "resumed" / "results.json"))
+    for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
+                "test_episode_returns"):
+        assert a[key] == b[key], key

@@ -12,38 +12,45 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import Env, TaskSplit
-from metadt_jax.checkpoint import save_params
+from metadt_jax.checkpoint import remove, save_tree
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
-from metadt_jax.progress import Progress
+from metadt_jax.resumable import run_resumable
 
 RANDOM_SCORE_EPISODES = 100
 
 
-def train_sac(env: Env, tasks, cfg: SACConfig, key, progress: bool = True):
-    """SAC on every task at once. Returns (actor checkpoints [task, n_ckpt, ...],
-    training-episode returns [task, n_episodes])."""
+def train_sac(env: Env, tasks, cfg: SACConfig, key, progress: bool = True,
+              partial_dir: str | None = None, config_hash: str = "",
+              checkpoint_every_s: float = 30.0):
+    """SAC on every task at once, resumable from `partial_dir`. Returns (actor checkpoints
+    [task, n_ckpt, ...], training-episode returns [task, n_episodes])."""
     init, run_segments = make_sac(env, cfg)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    carry = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
     n_ckpt = cfg.total_steps // cfg.save_every
-    chunk = max(1, min(n_ckpt, n_ckpt // 10))   # ~10 progress lines
+    sac = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
+    checkpoints = jax.tree.map(lambda x: jnp.zeros((n_tasks, n_ckpt) + x.shape[1:], x.dtype),
+                               sac.agent.actor)
+    returns = jnp.full((n_tasks, cfg.total_steps), jnp.nan)
     run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)
-    bar = Progress("sac", cfg.total_steps, "env steps/task", progress)
-    checkpoints, returns, done = [], [], 0
-    while done < n_ckpt:
-        n = min(chunk, n_ckpt - done)
-        carry, ckpt, ret = run(carry, n)
-        checkpoints.append(ckpt)
-        returns.append(ret)
-        done += n
+    write = jax.jit(lambda buf, new, at: jax.lax.dynamic_update_slice_in_dim(buf, new, at, 1))
+
+    def advance(carry, done, n):
+        sac, checkpoints, returns = carry
+        sac, ckpt, ret = run(sac, n)
+        checkpoints = jax.tree.map(lambda b, c: write(b, c, done), checkpoints, ckpt)
+        returns = write(returns, ret, done * cfg.save_every)
         ret_np = np.asarray(ret)
         recent = float(np.nanmean(ret_np)) if np.isfinite(ret_np).any() else float("nan")
-        bar.update(done * cfg.save_every, episode_return=recent)
-    checkpoints = jax.tree.map(lambda *x: jnp.concatenate(x, 1), *checkpoints)
-    returns = np.concatenate([np.asarray(r) for r in returns], 1)
+        return (sac, checkpoints, returns), {"episode_return": recent}
+
+    _, checkpoints, returns = run_resumable(
+        "sac", n_ckpt, max(1, n_ckpt // 10), (sac, checkpoints, returns), advance,
+        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
+        checkpoint_every_s=checkpoint_every_s, unit="checkpoints")
+    returns = np.asarray(returns)
     episode_returns = np.stack([r[~np.isnan(r)] for r in returns])
     return checkpoints, episode_returns
 
@@ -86,20 +93,25 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
 
 
 def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
-                     progress: bool = True, checkpoint_dir: str | None = None
-                     ) -> Dict[str, OfflineDataset]:
+                     progress: bool = True, checkpoint_dir: str | None = None,
+                     checkpoint_every_s: float = 30.0) -> Dict[str, OfflineDataset]:
     """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets.
-    With `checkpoint_dir`, the actor checkpoints ([task, n_ckpt, ...]) are saved there."""
+    With `checkpoint_dir`, the actor checkpoints ([task, n_ckpt, ...]) are saved there and SAC
+    resumes from `checkpoint_dir + ".partial"` after an interruption."""
     key = jax.random.key(data_cfg.seed)
     k_sac, k_score, k_random, k_medium, k_expert = jax.random.split(key, 5)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
-    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, progress)
+    config_hash = stage_hash(sac_cfg, data_cfg)
+    partial = checkpoint_dir + ".partial" if checkpoint_dir is not None else None
+    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, progress, partial,
+                                           config_hash, checkpoint_every_s)
     t_sac = time.perf_counter() - t0
     if checkpoint_dir is not None:
-        save_params(checkpoint_dir, checkpoints, {"config_hash": stage_hash(sac_cfg, data_cfg),
-                                                  "save_every": sac_cfg.save_every})
+        save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
+                                                "save_every": sac_cfg.save_every})
+        remove(partial)
     scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score)
     r_random = random_returns(env, tasks, k_random)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
