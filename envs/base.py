@@ -61,7 +61,7 @@ class Env(abc.ABC):
     n_train_tasks: int
     n_test_tasks: int
     action_high: float   # actions live in [-action_high, action_high]^act_dim
-    # Return-to-go scale of the Decision Transformer input (original code: 10 Point-Robot, else 500).
+    # Return-to-go scale of the transformer input (original: 10 Point-Robot, 500 otherwise).
     rtg_scale: float = 500.0
 
     @abc.abstractmethod

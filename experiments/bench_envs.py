@@ -16,7 +16,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 
 def _time(fn, *args, repeats: int) -> float:
@@ -82,7 +81,7 @@ def main(argv=None) -> int:
             row = bench_env(name, batch, args.steps, args.repeats)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print(f"\n| env | batch | project env steps/s | raw mjx env steps/s | ratio | device |")
+    print("\n| env | batch | project env steps/s | raw mjx env steps/s | ratio | device |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['env']} | {r['batch']} | {r['project_steps_per_s']:,.0f} | "

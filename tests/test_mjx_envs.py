@@ -2,7 +2,6 @@
 every check reads from it: dims, NaN-free episodes, reward formulas by hand, physics parity
 with CPU MuJoCo, and per-task dynamics for hopper/walker."""
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

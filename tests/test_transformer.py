@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from metadt_jax.config import MetaDTConfig
-from metadt_jax.models.transformer import MetaDecisionTransformer, Segment, attention_mask, interleave
+from metadt_jax.models.transformer import (MetaDecisionTransformer, Segment, attention_mask,
+                                          interleave)
 from metadt_jax.train.meta_dt import dummy_inputs, masked_action_mse
 
 OBS, ACT, LATENT, T = 3, 2, 4, 20

@@ -11,7 +11,7 @@ import numpy as np
 
 
 def return_to_go(rewards: jax.Array) -> jax.Array:
-    """R̂_t = sum_{i >= t} r_i (undiscounted, DT Sec. 3.2) along the last axis. [..., T] -> [..., T]."""
+    """R̂_t = sum_{i >= t} r_i (undiscounted, DT Sec. 3.2) on the last axis: [..., T] -> [..., T]."""
     return jnp.flip(jnp.cumsum(jnp.flip(rewards, -1), -1), -1)
 
 

@@ -2,8 +2,9 @@
 
 `make_world_model_train(cfg, obs_dim)` returns pure functions of one seed (vmap them over
 seeds): `init(key, data) -> state`, `run(state, data, n) -> (state, mean loss)` (n steps in a
-`lax.scan`, batches sampled inside jit) and `valid_loss(params, data, indices)`. Model selection keeps the parameters with the
-lowest loss on held-out EPISODES OF TRAINING TASKS: test tasks are never looked at.
+`lax.scan`, batches sampled inside jit) and `valid_loss(params, data, indices)`. Model
+selection keeps the parameters with the lowest loss on held-out EPISODES OF TRAINING TASKS:
+test tasks are never looked at.
 """
 from __future__ import annotations
 
