@@ -23,7 +23,7 @@ from metadt_jax.data.sampling import state_normalizer, target_return
 from metadt_jax.errors import ConfigError, NonFiniteError
 from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
 from metadt_jax.io import write_json
-from metadt_jax.resumable import run_resumable
+from metadt_jax.resumable import LoopOptions, run_resumable
 from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
 from metadt_jax.train.world_model import make_world_model_train
 
@@ -53,13 +53,14 @@ def dataset_path(cache: str, cfg: RunConfig, dataset_type: str) -> str:
 
 
 def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
-                    checkpoint_every_s: float = 30.0) -> OfflineDataset:
+                    checkpoint_every_s: float = 30.0, log_dir: str | None = None
+                    ) -> OfflineDataset:
     """Stage 1: SAC + rollouts for medium, expert and mixed, unless already on disk."""
     paths = {t: dataset_path(cache, cfg, t) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
         actors = os.path.join(os.path.dirname(paths["medium"]), "sac_actor_checkpoints")
         datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress, actors,
-                                    checkpoint_every_s)
+                                    checkpoint_every_s, log_dir)
         for name, path in paths.items():
             save_dataset(path, datasets[name])
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
@@ -79,8 +80,7 @@ def _select(better, new, old):
 
 
 def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
-                       seeds: List[int], progress: bool, partial_dir: str | None = None,
-                       config_hash: str = "", checkpoint_every_s: float = 30.0):
+                       seeds: List[int], opts: LoopOptions = LoopOptions()):
     """Alg. 1 for every seed at once; keeps each seed's best validation parameters.
     Returns (best params [S, ...], best validation loss [S])."""
     wcfg = cfg.world_model
@@ -105,14 +105,12 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
 
     _, best_params, best_loss = run_resumable(
         "world_model", wcfg.steps, wcfg.valid_every, (state, best_params, best_loss), advance,
-        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
-        checkpoint_every_s=checkpoint_every_s)
+        opts)
     return best_params, np.asarray(best_loss)
 
 
-def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int], progress: bool,
-                       partial_dir: str | None = None, config_hash: str = "",
-                       checkpoint_every_s: float = 30.0):
+def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int],
+                       opts: LoopOptions = LoopOptions()):
     """Alg. 2 for every seed at once: dt_data has a leading seed axis. Returns (params
     [S, ...], mean loss of every log interval [n_logs, S])."""
     mcfg = cfg.meta_dt
@@ -130,9 +128,7 @@ def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int], progress:
             {"loss": float(np.mean(loss))}
 
     state, losses = run_resumable(
-        cfg.algo, mcfg.steps, mcfg.log_every, (state, losses), advance,
-        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
-        checkpoint_every_s=checkpoint_every_s)
+        cfg.algo, mcfg.steps, mcfg.log_every, (state, losses), advance, opts)
     return state.params, np.asarray(losses)
 
 
@@ -152,7 +148,8 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     seconds: Dict[str, float] = {}
 
     t0 = time.perf_counter()
-    dataset = ensure_datasets(cfg, env, cache, progress, checkpoint_every_s)
+    log_dir = os.path.join(out_dir, "logs")   # CSV + TensorBoard, written while stages run
+    dataset = ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)
     seconds["datasets"] = time.perf_counter() - t0
     train_ids, test_ids = dataset.train_ids, dataset.test_ids
     train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
@@ -173,9 +170,8 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         if has_checkpoint(wm_dir):
             wm_params, _ = load_tree(wm_dir, wm_target, wm_hash)
         else:
-            wm_params, best = train_world_models(cfg, env, train_data, seeds, progress,
-                                                 wm_dir + ".partial", wm_hash,
-                                                 checkpoint_every_s)
+            wm_params, best = train_world_models(cfg, env, train_data, seeds, LoopOptions(
+                wm_dir + ".partial", wm_hash, checkpoint_every_s, progress, log_dir))
             save_tree(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
                                           "seeds": seeds})
             remove(wm_dir + ".partial")
@@ -201,8 +197,8 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
                                    jax.jit(lambda d: prepare(None, d))(train_data))
         else:
             dt_data = jax.jit(jax.vmap(prepare, in_axes=(0, None)))(wm_params, train_data)
-        dt_params, losses = train_transformers(cfg, env, dt_data, seeds, progress,
-                                               dt_dir + ".partial", dt_hash, checkpoint_every_s)
+        dt_params, losses = train_transformers(cfg, env, dt_data, seeds, LoopOptions(
+            dt_dir + ".partial", dt_hash, checkpoint_every_s, progress, log_dir))
         losses = losses.tolist()
         save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
                                       "loss_curve": losses})

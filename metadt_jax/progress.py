@@ -1,18 +1,30 @@
-"""Progress lines with rate and ETA for long stages (printed to stderr)."""
+"""Progress lines with rate and ETA for long stages (stderr), and the same metrics as CSV
+(`<log_dir>/<stage>.csv`) and TensorBoard scalars (`<log_dir>/tensorboard/`)."""
 from __future__ import annotations
 
+import csv
+import os
 import sys
 import time
+from typing import Optional
 
 
 class Progress:
     def __init__(self, stage: str, total: int, unit: str = "steps", enabled: bool = True,
-                 stream=None):
+                 stream=None, log_dir: Optional[str] = None):
         self.stage, self.total, self.unit, self.enabled = stage, total, unit, enabled
         self.stream = stream or sys.stderr
         self.start = time.perf_counter()
+        self.log_dir = log_dir
+        self._writer = None
+        if log_dir is not None:
+            os.makedirs(log_dir, exist_ok=True)
+            from tensorboardX import SummaryWriter
+            self._writer = SummaryWriter(os.path.join(log_dir, "tensorboard"))
 
     def update(self, done: int, **metrics) -> None:
+        if self.log_dir is not None:
+            self._log(done, metrics)
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.start
@@ -21,6 +33,19 @@ class Progress:
         extra = "".join(f" {k} {v:.4g}" for k, v in metrics.items())
         print(f"[{self.stage}] {done}/{self.total} {self.unit} {100 * done / self.total:5.1f}% "
               f"{rate:.1f} {self.unit}/s ETA {eta:.0f}s{extra}", file=self.stream, flush=True)
+
+    def _log(self, done: int, metrics: dict) -> None:
+        path = os.path.join(self.log_dir, f"{self.stage}.csv")
+        new = not os.path.exists(path)
+        with open(path, "a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow([self.unit, "seconds", *metrics])
+            writer.writerow([done, f"{time.perf_counter() - self.start:.3f}",
+                             *(f"{v:.6g}" for v in metrics.values())])
+        for name, value in metrics.items():
+            self._writer.add_scalar(f"{self.stage}/{name}", value, done)
+        self._writer.flush()
 
     def note(self, message: str) -> None:
         if self.enabled:

@@ -41,6 +41,13 @@ def test_smoke_pipeline_writes_results(smoke_run):
     assert -20 * 3 < results["test_return_mean"] < 0
     assert json.load(open(os.path.join(out, "config.json")))["preset"] == "smoke"
     assert "[sac]" in proc.stderr and "[meta_dt]" in proc.stderr   # progress lines
+    # CSV and TensorBoard logs of every long stage.
+    for stage in ("sac", "world_model", "meta_dt"):
+        rows = open(os.path.join(out, "logs", f"{stage}.csv")).read().splitlines()
+        assert len(rows) >= 2 and "seconds" in rows[0]
+    assert "loss" in open(os.path.join(out, "logs", "meta_dt.csv")).readline()
+    assert any(f.startswith("events.out.tfevents")
+               for f in os.listdir(os.path.join(out, "logs", "tensorboard")))
 
 
 def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
@@ -199,14 +206,16 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
                              str(tmp_path / "resumed"), "--cache", cache2], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 600
-    partial = None
-    while time.time() < deadline and partial is None:
+    done_at_kill = None
+    while time.time() < deadline and done_at_kill is None:
         for root, dirs, files in os.walk(cache2):
             if root.endswith(".partial") and "transformer" in root and "meta.json" in files:
-                partial = root
+                try:   # the saver may be replacing this very checkpoint
+                    done_at_kill = json.load(open(os.path.join(root, "meta.json")))["done"]
+                except (OSError, ValueError):
+                    pass
         time.sleep(0.2)
-    assert partial is not None, "no partial checkpoint appeared"
-    done_at_kill = json.load(open(os.path.join(partial, "meta.json")))["done"]
+    assert done_at_kill is not None, "no partial checkpoint appeared"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (tmp_path / "resumed" / "results.json").exists()

@@ -17,15 +17,13 @@ from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
-from metadt_jax.resumable import run_resumable
+from metadt_jax.resumable import LoopOptions, run_resumable
 
 RANDOM_SCORE_EPISODES = 100
 
 
-def train_sac(env: Env, tasks, cfg: SACConfig, key, progress: bool = True,
-              partial_dir: str | None = None, config_hash: str = "",
-              checkpoint_every_s: float = 30.0):
-    """SAC on every task at once, resumable from `partial_dir`. Returns (actor checkpoints
+def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOptions()):
+    """SAC on every task at once, resumable from `opts.partial_dir`. Returns (actor checkpoints
     [task, n_ckpt, ...], training-episode returns [task, n_episodes])."""
     init, run_segments = make_sac(env, cfg)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
@@ -47,9 +45,8 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, progress: bool = True,
         return (sac, checkpoints, returns), {"episode_return": recent}
 
     _, checkpoints, returns = run_resumable(
-        "sac", n_ckpt, max(1, n_ckpt // 10), (sac, checkpoints, returns), advance,
-        partial_dir=partial_dir, config_hash=config_hash, progress=progress,
-        checkpoint_every_s=checkpoint_every_s, unit="checkpoints")
+        "sac", n_ckpt, max(1, n_ckpt // 10), (sac, checkpoints, returns), advance, opts,
+        unit="checkpoints")
     returns = np.asarray(returns)
     episode_returns = np.stack([r[~np.isnan(r)] for r in returns])
     return checkpoints, episode_returns
@@ -94,7 +91,8 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
 
 def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
                      progress: bool = True, checkpoint_dir: str | None = None,
-                     checkpoint_every_s: float = 30.0) -> Dict[str, OfflineDataset]:
+                     checkpoint_every_s: float = 30.0, log_dir: str | None = None
+                     ) -> Dict[str, OfflineDataset]:
     """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets.
     With `checkpoint_dir`, the actor checkpoints ([task, n_ckpt, ...]) are saved there and SAC
     resumes from `checkpoint_dir + ".partial"` after an interruption."""
@@ -105,8 +103,8 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     t0 = time.perf_counter()
     config_hash = stage_hash(sac_cfg, data_cfg)
     partial = checkpoint_dir + ".partial" if checkpoint_dir is not None else None
-    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, progress, partial,
-                                           config_hash, checkpoint_every_s)
+    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, LoopOptions(
+        partial, config_hash, checkpoint_every_s, progress, log_dir))
     t_sac = time.perf_counter() - t0
     if checkpoint_dir is not None:
         save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
