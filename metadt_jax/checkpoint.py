@@ -1,8 +1,7 @@
 """Orbax checkpoints of pytrees, with a sidecar naming the config they belong to.
 
-A checkpoint directory holds `tree/` (orbax, written to a temporary name and renamed by orbax,
-so a half-written one is never taken as valid) and `meta.json` (written atomically, last): a
-directory without `meta.json` is an unfinished save and is ignored. Typed PRNG keys are stored
+A checkpoint directory holds `tree/` (orbax) and `meta.json`; it is assembled under a staging
+name and renamed into place, and a directory without `meta.json` is ignored. Typed PRNG keys are stored
 as their key data and rewrapped on restore.
 
 Long stages save their whole training state to `<final>.partial` at intervals
@@ -31,14 +30,23 @@ def _unwrap_keys(tree):
 
 
 def save_tree(directory: str, tree, meta: dict) -> None:
+    """Writes beside `directory` and swaps it in, so a kill mid-save keeps the previous
+    checkpoint complete (only the instant between two renames leaves none)."""
     directory = os.path.abspath(directory)
-    if os.path.exists(directory):
-        shutil.rmtree(directory)
-    os.makedirs(directory)
+    staging, previous = directory + ".tmp", directory + ".old"
+    for path in (staging, previous):
+        if os.path.exists(path):
+            shutil.rmtree(path)
+    os.makedirs(staging)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(os.path.join(directory, "tree"), _unwrap_keys(tree))
+    checkpointer.save(os.path.join(staging, "tree"), _unwrap_keys(tree))
     checkpointer.wait_until_finished()
-    write_json(os.path.join(directory, "meta.json"), meta)
+    write_json(os.path.join(staging, "meta.json"), meta)
+    if os.path.exists(directory):
+        os.rename(directory, previous)
+    os.rename(staging, directory)
+    if os.path.exists(previous):
+        shutil.rmtree(previous)
 
 
 def has_checkpoint(directory: str) -> bool:

@@ -227,3 +227,20 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
                 "test_episode_returns"):
         assert a[key] == b[key], key
+
+
+def test_nan_loss_stops_with_stage_and_step(capsys, tmp_path, smoke_run):
+    _, cache, _, _ = smoke_run
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--quiet", "--out",
+                             str(out), "--cache", str(_copy_datasets(cache, tmp_path)),
+                             "--set", "world_model.lr=1e30"],
+                    "world_model loss became nan at step 100")
+    assert not (out / "results.json").exists()
+
+
+def _copy_datasets(cache, tmp_path):
+    import shutil
+    dst = tmp_path / "cache"
+    shutil.copytree(os.path.join(cache, "datasets"), dst / "datasets")
+    return dst
