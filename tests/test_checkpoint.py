@@ -1,0 +1,42 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from metadt_jax.checkpoint import has_checkpoint, load_partial, load_tree, save_tree
+from metadt_jax.errors import CheckpointError
+
+
+def _tree():
+    return {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(3),
+            "step": jnp.asarray(7, jnp.int32)}
+
+
+def test_round_trip_with_prng_keys(tmp_path):
+    d = str(tmp_path / "ckpt")
+    save_tree(d, _tree(), {"config_hash": "abc", "done": 7})
+    tree, meta = load_tree(d, _tree(), "abc")
+    np.testing.assert_array_equal(tree["w"], _tree()["w"])
+    np.testing.assert_array_equal(jax.random.key_data(tree["key"]),
+                                  jax.random.key_data(_tree()["key"]))
+    assert meta["done"] == 7
+    save_tree(d, _tree(), {"config_hash": "abc", "done": 8})     # overwrite in place
+    assert load_partial(d, _tree(), "abc")[1]["done"] == 8
+    assert not (tmp_path / "ckpt.tmp").exists() and not (tmp_path / "ckpt.old").exists()
+
+
+def test_checkpoint_of_another_config_is_refused(tmp_path):
+    d = str(tmp_path / "ckpt")
+    save_tree(d, _tree(), {"config_hash": "abc"})
+    with pytest.raises(CheckpointError, match="made for config 'abc', this run has 'xyz'"):
+        load_tree(d, _tree(), "xyz")
+    other_shape = dict(_tree(), w=jnp.zeros((4, 4)))
+    with pytest.raises(CheckpointError, match="cannot be restored"):
+        load_tree(d, other_shape, "abc")
+
+
+def test_unfinished_save_is_not_a_checkpoint(tmp_path):
+    d = tmp_path / "ckpt"
+    (d / "tree").mkdir(parents=True)          # a save killed before meta.json
+    assert not has_checkpoint(str(d))
+    assert load_partial(str(d), _tree(), "abc") is None
