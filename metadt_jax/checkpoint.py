@@ -2,7 +2,7 @@
 
 A checkpoint directory holds `tree/` (orbax) and `meta.json`; it is assembled under a staging
 name and renamed into place, and a directory without `meta.json` is ignored. Typed PRNG keys are stored
-as their key data and rewrapped on restore.
+as their key data and rewrapped on restore; empty arrays are rebuilt from the target.
 
 Long stages save their whole training state to `<final>.partial` at intervals
 (`save_tree(..., meta={"done": n})`) and resume from it when restarted with the same command.
@@ -15,6 +15,7 @@ import shutil
 from typing import Any, Optional, Tuple
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from metadt_jax.errors import CheckpointError
@@ -25,8 +26,26 @@ def _is_key(x) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _unwrap_keys(tree):
-    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+def _storable(tree):
+    """Keys as key data; empty arrays (orbax refuses them, and mjx.Data has some) as a scalar
+    placeholder, rebuilt from the target's shape on restore."""
+    def one(x):
+        if _is_key(x):
+            return jax.random.key_data(x)
+        return jnp.zeros((), x.dtype) if x.size == 0 else x
+    return jax.tree.map(one, tree)
+
+
+def _abstract(x):
+    if _is_key(x):
+        return jax.ShapeDtypeStruct(x.shape + (2,), "uint32")
+    return jax.ShapeDtypeStruct(() if x.size == 0 else x.shape, x.dtype)
+
+
+def _rebuild(target, x):
+    if _is_key(target):
+        return jax.random.wrap_key_data(x)
+    return jnp.zeros(target.shape, target.dtype) if target.size == 0 else x
 
 
 def save_tree(directory: str, tree, meta: dict) -> None:
@@ -39,7 +58,7 @@ def save_tree(directory: str, tree, meta: dict) -> None:
             shutil.rmtree(path)
     os.makedirs(staging)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(os.path.join(staging, "tree"), _unwrap_keys(tree))
+    checkpointer.save(os.path.join(staging, "tree"), _storable(tree))
     checkpointer.wait_until_finished()
     write_json(os.path.join(staging, "meta.json"), meta)
     if os.path.exists(directory):
@@ -65,16 +84,13 @@ def load_tree(directory: str, target, expected_hash: str) -> Tuple[Any, dict]:
     if meta.get("config_hash") != expected_hash:
         raise CheckpointError(f"checkpoint {directory} was made for config "
                               f"{meta.get('config_hash')!r}, this run has {expected_hash!r}")
-    abstract = jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape + (2,), "uint32") if _is_key(x)
-        else jax.ShapeDtypeStruct(x.shape, x.dtype), target)
+    abstract = jax.tree.map(_abstract, target)
     try:
         raw = ocp.StandardCheckpointer().restore(os.path.join(directory, "tree"), abstract)
     except Exception as err:  # orbax raises many types for a damaged or mismatched tree
         raise CheckpointError(f"checkpoint {directory} cannot be restored for this config "
                               f"({type(err).__name__}: {str(err)[:160]})") from None
-    tree = jax.tree.map(lambda t, x: jax.random.wrap_key_data(x) if _is_key(t) else x,
-                        target, raw)
+    tree = jax.tree.map(_rebuild, target, raw)
     return tree, meta
 
 

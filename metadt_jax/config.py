@@ -158,6 +158,44 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
         },
     },
 }
+
+
+def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict[str, dict]]:
+    """MuJoCo envs: paper = Tables 4 and 6 (Medium); default = a few CPU minutes (weak data,
+    for trying the pipeline); smoke = seconds plus MJX compile time."""
+    return {
+        "paper": {
+            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=10000),
+            "world_model": dict(steps=50000, valid_every=2500),
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps),
+        },
+        "default": {
+            "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
+                        batch_size=64, score_episodes=2),
+            "data": dict(episodes_per_task=10),
+            "world_model": dict(steps=2000, valid_every=500, batch_size=256),
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
+                            d_model=64, mlp_dim=256, batch_size=32, log_every=250),
+            "eval": dict(zero_shot_episodes=2, few_shot_episodes=3, train_tasks_evaluated=2),
+        },
+        "smoke": {
+            "sac": dict(total_steps=400, warmup_steps=200, save_every=200, hidden=32,
+                        batch_size=32, score_episodes=1),
+            "data": dict(episodes_per_task=4),
+            "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
+                                batch_size=32),
+            "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32,
+                            mlp_dim=64, n_layers=1, batch_size=16, log_every=25),
+            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+        },
+    }
+
+
+# (SAC warm-up steps, Meta-DT learning rate, Meta-DT steps): paper Tables 4 and 6, Medium.
+for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000), "cheetah_dir": (10000, 6e-6, 100000),
+                    "ant_dir": (2000, 5e-5, 500000), "hopper_param": (10000, 5e-5, 100000),
+                    "walker_param": (2000, 5e-5, 100000)}.items():
+    _ENV_PRESETS[_env] = _mujoco_presets(*_args)
 for _name in ("paper", "default", "smoke"):
     PRESETS.register(_name, _name)
 

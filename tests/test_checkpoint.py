@@ -9,7 +9,7 @@ from metadt_jax.errors import CheckpointError
 
 def _tree():
     return {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(3),
-            "step": jnp.asarray(7, jnp.int32)}
+            "step": jnp.asarray(7, jnp.int32), "empty": jnp.zeros((4, 0))}   # as in mjx.Data
 
 
 def test_round_trip_with_prng_keys(tmp_path):
@@ -19,7 +19,7 @@ def test_round_trip_with_prng_keys(tmp_path):
     np.testing.assert_array_equal(tree["w"], _tree()["w"])
     np.testing.assert_array_equal(jax.random.key_data(tree["key"]),
                                   jax.random.key_data(_tree()["key"]))
-    assert meta["done"] == 7
+    assert meta["done"] == 7 and tree["empty"].shape == (4, 0)
     save_tree(d, _tree(), {"config_hash": "abc", "done": 8})     # overwrite in place
     assert load_partial(d, _tree(), "abc")[1]["done"] == 8
     assert not (tmp_path / "ckpt.tmp").exists() and not (tmp_path / "ckpt.old").exists()

@@ -1,0 +1,49 @@
+import pytest
+
+from envs import UnknownNameError
+from metadt_jax.config import resolve, stage_hash
+from metadt_jax.errors import ConfigError
+
+
+def test_paper_presets_follow_tables_4_and_6():
+    pr = resolve("point_robot", "paper")
+    assert (pr.sac.total_steps, pr.sac.warmup_steps, pr.sac.save_every) == (2000, 100, 40)
+    assert (pr.meta_dt.seq_len, pr.meta_dt.prompt_len, pr.meta_dt.lr, pr.meta_dt.steps) == \
+        (8, 3, 1e-4, 100000)
+    for env, warmup, lr, steps in (("cheetah_vel", 2000, 5e-5, 100000),
+                                   ("cheetah_dir", 10000, 6e-6, 100000),
+                                   ("ant_dir", 2000, 5e-5, 500000),
+                                   ("hopper_param", 10000, 5e-5, 100000),
+                                   ("walker_param", 2000, 5e-5, 100000)):
+        c = resolve(env, "paper")
+        assert (c.sac.total_steps, c.sac.warmup_steps, c.sac.save_every) == \
+            (500000, warmup, 10000)
+        assert (c.meta_dt.seq_len, c.meta_dt.prompt_len, c.meta_dt.lr, c.meta_dt.steps) == \
+            (20, 5, lr, steps)
+        assert c.world_model.context_horizon == 4 and c.meta_dt.batch_size == 128
+
+
+def test_algorithms_are_configs_of_one_backbone():
+    base = resolve("point_robot", "smoke").meta_dt
+    dt = resolve("point_robot", "smoke", algo="dt").meta_dt
+    assert (dt.use_context, dt.use_prompt) == (False, False)
+    assert resolve("point_robot", "smoke", algo="wo_context").meta_dt.use_prompt
+    assert resolve("point_robot", "smoke", algo="wo_com").meta_dt.prompt_selection == "random"
+    assert base.seq_len == dt.seq_len and base.lr == dt.lr
+
+
+def test_overrides_and_errors():
+    c = resolve("point_robot", "smoke", overrides={"meta_dt": {"steps": 200}})
+    assert c.meta_dt.steps == 200
+    with pytest.raises(ConfigError, match="unknown meta_dt field"):
+        resolve("point_robot", "smoke", overrides={"meta_dt": {"stepz": 1}})
+    with pytest.raises(ConfigError, match="unknown config stage"):
+        resolve("point_robot", "smoke", overrides={"trainer": {"steps": 1}})
+    with pytest.raises(UnknownNameError, match="valid presets: default, paper, smoke"):
+        resolve("point_robot", "fast")
+
+
+def test_stage_hash_changes_with_config():
+    a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
+    assert stage_hash(a.sac) != stage_hash(b.sac)
+    assert stage_hash(a.sac) == stage_hash(resolve("point_robot", "smoke", seed=3).sac)
