@@ -1,8 +1,9 @@
 """Orbax checkpoints of pytrees, with a sidecar naming the config they belong to.
 
 A checkpoint directory holds `tree/` (orbax) and `meta.json`; it is assembled under a staging
-name and renamed into place, and a directory without `meta.json` is ignored. Typed PRNG keys are stored
-as their key data and rewrapped on restore; empty arrays are rebuilt from the target.
+name and renamed into place, and a directory without `meta.json` is ignored. Typed PRNG keys
+are stored as their key data and rewrapped on restore; empty arrays are rebuilt from the
+target.
 
 Long stages save their whole training state to `<final>.partial` at intervals
 (`save_tree(..., meta={"done": n})`) and resume from it when restarted with the same command.

@@ -29,6 +29,7 @@ class SACConfig:
     gamma: float = 0.99
     alpha: float = 0.2             # fixed entropy coefficient
     score_episodes: int = 10       # episodes scoring each checkpoint
+    random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,7 +172,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
         },
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
-                        batch_size=64, score_episodes=2),
+                        batch_size=64, score_episodes=2, random_episodes=4),
             "data": dict(episodes_per_task=10),
             "world_model": dict(steps=2000, valid_every=500, batch_size=256),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
@@ -180,7 +181,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
         },
         "smoke": {
             "sac": dict(total_steps=400, warmup_steps=200, save_every=200, hidden=32,
-                        batch_size=32, score_episodes=1),
+                        batch_size=32, score_episodes=1, random_episodes=1),
             "data": dict(episodes_per_task=4),
             "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
                                 batch_size=32),
@@ -253,6 +254,7 @@ def validate(cfg: RunConfig) -> None:
     for name, value in (("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
                         ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
                         ("sac.score_episodes", s.score_episodes),
+                        ("sac.random_episodes", s.random_episodes),
                         ("data.episodes_per_task", d.episodes_per_task),
                         ("world_model.steps", w.steps), ("world_model.batch_size", w.batch_size),
                         ("world_model.valid_every", w.valid_every),

@@ -214,14 +214,14 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
                           jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
                           jnp.full(n_seeds, g_star))
     split = env.task_split()
-    test_tasks = jax.tree.map(jnp.asarray, split.select(test_ids))
     train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
-    train_tasks = jax.tree.map(jnp.asarray, split.select(train_eval_ids))
+    # Test tasks and the evaluated training tasks in one batch: one compiled program.
+    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
+                                                                          train_eval_ids])))
     run_eval = jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
-    keys = seed_keys(seeds, _EVAL_KEY)
-    test_returns = np.asarray(run_eval(policy, test_tasks, keys))          # [S, task, episode]
-    train_returns = np.asarray(run_eval(policy, train_tasks, jax.vmap(
-        lambda k: jax.random.fold_in(k, 1))(keys)))
+    returns = np.asarray(run_eval(policy, eval_tasks, seed_keys(seeds, _EVAL_KEY)))
+    test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
+    train_returns = returns[:, len(test_ids):]
     seconds["evaluation"] = time.perf_counter() - t0
 
     score = (lambda r: few_shot_score(r)) if cfg.mode == "few_shot" else (lambda r: r.mean(-1))

@@ -19,8 +19,6 @@ from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
 from metadt_jax.resumable import LoopOptions, run_resumable
 
-RANDOM_SCORE_EPISODES = 100
-
 
 def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOptions()):
     """SAC on every task at once, resumable from `opts.partial_dir`. Returns (actor checkpoints
@@ -70,11 +68,11 @@ def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key) -> np.n
                                                     jax.random.split(key, n_tasks)))
 
 
-def random_returns(env: Env, tasks, key) -> np.ndarray:
+def random_returns(env: Env, tasks, key, n_episodes: int) -> np.ndarray:
     """Mean return of the uniform-random policy per task: [task]."""
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     run = jax.vmap(lambda task, k: rollout_episodes(env, random_policy(env), None, task, k,
-                                                    RANDOM_SCORE_EPISODES).rewards.sum(-1).mean())
+                                                    n_episodes).rewards.sum(-1).mean())
     return np.asarray(jax.jit(run)(tasks, jax.random.split(key, n_tasks)))
 
 
@@ -111,19 +109,22 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                                                 "save_every": sac_cfg.save_every})
         remove(partial)
     scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score)
-    r_random = random_returns(env, tasks, k_random)
+    r_random = random_returns(env, tasks, k_random, sac_cfg.random_episodes)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
     policy = make_policy(env, sac_cfg)
     pick = lambda ids: jax.tree.map(lambda x: x[jnp.arange(n_tasks), ids], checkpoints)
-    collect = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
-        env, policy, p, task, k, data_cfg.episodes_per_task)))
     last = np.full(n_tasks, scores.shape[1] - 1)
-    trajectories = {
-        "medium": collect(pick(jnp.asarray(medium_ids)), tasks, jax.random.split(k_medium,
-                                                                                 n_tasks)),
-        "expert": collect(pick(jnp.asarray(last)), tasks, jax.random.split(k_expert, n_tasks)),
-    }
+    # Medium and expert rollouts as one batch of 2 x n_tasks agents: one compiled program.
+    both = jax.tree.map(lambda m, e: jnp.concatenate([m, e]), pick(jnp.asarray(medium_ids)),
+                        pick(jnp.asarray(last)))
+    both_tasks = jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks)
+    keys = jnp.concatenate([jax.random.split(k_medium, n_tasks),
+                            jax.random.split(k_expert, n_tasks)])
+    traj = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
+        env, policy, p, task, k, data_cfg.episodes_per_task)))(both, both_tasks, keys)
+    trajectories = {"medium": jax.tree.map(lambda x: x[:n_tasks], traj),
+                    "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
     n_expert = int(round(data_cfg.mixed_expert_fraction * data_cfg.episodes_per_task))
     trajectories["mixed"] = jax.tree.map(
         lambda m, e: jnp.concatenate([m[:, :data_cfg.episodes_per_task - n_expert],
