@@ -110,14 +110,16 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
 
 
 def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int],
-                       opts: LoopOptions = LoopOptions()):
-    """Alg. 2 for every seed at once: dt_data has a leading seed axis. Returns (params
+                       opts: LoopOptions = LoopOptions(), data_per_seed: bool = True):
+    """Alg. 2 for every seed at once. dt_data has a leading seed axis if `data_per_seed`
+    (z from each seed's world model), else one copy serves every seed. Returns (params
     [S, ...], mean loss of every log interval [n_logs, S])."""
     mcfg = cfg.meta_dt
     _, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
                                       cfg.world_model.latent_dim, env.episode_len)
     state = jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY))
-    run = jax.jit(jax.vmap(run, in_axes=(0, 0, None)), static_argnums=2, donate_argnums=0)
+    run = jax.jit(jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None)),
+                  static_argnums=2, donate_argnums=0)
     losses = jnp.full((mcfg.steps // mcfg.log_every, len(seeds)), jnp.nan)
 
     def advance(carry, done, n):
@@ -192,13 +194,13 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         dt_params, dt_meta = load_tree(dt_dir, dt_target, dt_hash)
         losses = dt_meta["loss_curve"]
     else:
-        if wm_params is None:   # no world model: one copy of the data for every seed
-            dt_data = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(seeds),) + x.shape),
-                                   jax.jit(lambda d: prepare(None, d))(train_data))
+        if wm_params is None:   # no world model: one copy of the data serves every seed
+            dt_data = jax.jit(lambda d: prepare(None, d))(train_data)
         else:
             dt_data = jax.jit(jax.vmap(prepare, in_axes=(0, None)))(wm_params, train_data)
         dt_params, losses = train_transformers(cfg, env, dt_data, seeds, LoopOptions(
-            dt_dir + ".partial", dt_hash, checkpoint_every_s, progress, log_dir))
+            dt_dir + ".partial", dt_hash, checkpoint_every_s, progress, log_dir),
+            data_per_seed=wm_params is not None)
         losses = losses.tolist()
         save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
                                       "loss_curve": losses})
