@@ -10,7 +10,8 @@ the CPU parity model `mj_model_for_task` is edited the same way.
 
 Models: gymnasium's copies of the standard gym models (half_cheetah, ant, hopper, walker2d),
 loaded as they are except hopper/walker's timestep, 0.004 as in the original's
-rand_param_envs (gymnasium: 0.002).
+rand_param_envs (gymnasium: 0.002), and, with the default physics="fast", capped solver
+iterations and Euler instead of RK4 (`load_model`).
 """
 from __future__ import annotations
 
@@ -31,6 +32,29 @@ def gym_model_path(name: str) -> str:
     return os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", name)
 
 
+# Solver settings of the "fast" physics (the default): at most 4 constraint-solver and 8
+# line-search iterations (MuJoCo's defaults: 100 and 50) and the Euler integrator where the
+# gym file asks for RK4 (ant, hopper, walker2d), as brax's MJX copies of these models do. On MJX
+# a batched solver loop runs until the slowest env converges, and RK4 costs four dynamics
+# evaluations per step; "exact" keeps the gym files' settings (README: deviations).
+PHYSICS = ("fast", "exact")
+FAST_SOLVER_ITERATIONS, FAST_LS_ITERATIONS = 4, 8
+
+
+def load_model(xml: str, timestep: float | None, physics: str) -> mujoco.MjModel:
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {', '.join(PHYSICS)}; got {physics!r}")
+    model = mujoco.MjModel.from_xml_path(gym_model_path(xml))
+    if timestep is not None:
+        model.opt.timestep = timestep
+    if physics == "fast":
+        model.opt.iterations = min(model.opt.iterations, FAST_SOLVER_ITERATIONS)
+        model.opt.ls_iterations = min(model.opt.ls_iterations, FAST_LS_ITERATIONS)
+        if model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+            model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    return model
+
+
 class MJXLocomotion(Env):
     """Shared machinery: model loading, reset noise, frame-skipped MJX stepping."""
     xml: str
@@ -40,10 +64,9 @@ class MJXLocomotion(Env):
     reset_noise: float = 0.1
     action_high = 1.0
 
-    def __init__(self):
-        model = mujoco.MjModel.from_xml_path(gym_model_path(self.xml))
-        if self.timestep is not None:
-            model.opt.timestep = self.timestep
+    def __init__(self, physics: str = "fast"):
+        self.physics = physics
+        model = load_model(self.xml, self.timestep, physics)
         self.mj_model = model
         self.mjx_model = mjx.put_model(model)
         self.dt = model.opt.timestep * self.frame_skip
@@ -95,8 +118,8 @@ class CheetahBase(MJXLocomotion):
     frame_skip = 5
     obs_dim, act_dim, episode_len = 20, 6, 200
 
-    def __init__(self):
-        super().__init__()
+    def __init__(self, physics: str = "fast"):
+        super().__init__(physics)
         self.torso = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
 
     def observe(self, data):
@@ -136,11 +159,12 @@ class AntDir(MJXLocomotion):
     obs_dim, act_dim, episode_len = 27, 8, 200
     n_train_tasks, n_test_tasks = 45, 5
 
-    def __init__(self, contact_cost_weight: float = 0.0, max_angle: float = 2 * np.pi):
+    def __init__(self, contact_cost_weight: float = 0.0, max_angle: float = 2 * np.pi,
+                 physics: str = "fast"):
         """contact_cost_weight: the gym term 5e-4·Σclip(cfrc_ext, -1, 1)² read zeros in the
         original, so its default is 0 here; > 0 computes it (mjx.rne_postconstraint).
         max_angle: directions U[0, max_angle) (the OOD split trains on [0, 1.5π])."""
-        super().__init__()
+        super().__init__(physics)
         self.contact_cost_weight, self.max_angle = contact_cost_weight, max_angle
 
     def sample_tasks(self, key, n):
@@ -187,8 +211,7 @@ class ParamBase(MJXLocomotion):
 
     def mj_model_for_task(self, task: Dict[str, np.ndarray]) -> mujoco.MjModel:
         """A CPU MjModel with this task's parameters, edited as the MJX model is."""
-        model = mujoco.MjModel.from_xml_path(gym_model_path(self.xml))
-        model.opt.timestep = self.timestep
+        model = load_model(self.xml, self.timestep, self.physics)
         for field, value in task.items():
             getattr(model, field)[:] = np.asarray(value)
         return model

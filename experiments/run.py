@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default ./cache)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
                    help="override one config value, e.g. --set meta_dt.steps=2000 (repeatable; "
-                        "stages: sac, data, world_model, meta_dt, eval)")
+                        "stages: sac, data, world_model, meta_dt, eval, split)")
     p.add_argument("--checkpoint-every", default="30", metavar="SECONDS",
                    help="save the state of long stages this often, so a killed run resumes "
                         "when restarted with the same command (default 30)")

@@ -21,7 +21,11 @@ class SACConfig:
     """Per-task SAC (paper Table 4)."""
     total_steps: int = 2000
     warmup_steps: int = 100        # uniform-random actions before the first update
-    save_every: int = 40           # checkpoint frequency (env steps)
+    save_every: int = 40           # checkpoint frequency (env steps per task)
+    # Envs per task stepped in lock step, and gradient updates after each step of them
+    # (paper: 1 and 1). total_steps counts env steps per task over all its envs.
+    envs_per_task: int = 1
+    updates_per_iteration: int = 1
     hidden: int = 128
     batch_size: int = 256
     lr: float = 3e-4
@@ -52,6 +56,9 @@ class WorldModelConfig:
     decoder_layers: int = 2
     decoders: str = "both"         # paper: both; original: one per env ("reward"|"transition")
     reward_uses_next_state: bool = True   # App. D and original: R(s, a, s', z)
+    # Standardise states and rewards inside the model with training-task statistics (the
+    # paper does not say; the original feeds raw values: False).
+    normalize: bool = True
     lr: float = 1e-3
     batch_size: int = 128
     steps: int = 20000
@@ -92,6 +99,14 @@ class EvalConfig:
     few_shot_episodes: int = 5     # sequential episodes per test task (first one has no prompt)
     target_return: str = "train_task_best_mean"   # G*, from training tasks only
     train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
+    eval_every: int = 0            # test return (both modes) every N training steps; 0 = end only
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitConfig:
+    """Which of the benchmark's training tasks the models learn from (the paper's study of
+    15 / 30 / 45 training tasks); test tasks are always the held-out ones."""
+    train_tasks: int = 0           # the first N training tasks; 0 = all
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +123,7 @@ class RunConfig:
     world_model: WorldModelConfig
     meta_dt: MetaDTConfig
     eval: EvalConfig
+    split: SplitConfig = SplitConfig()
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -220,7 +236,7 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     stages = {}
     for stage, cls in (("sac", SACConfig), ("data", DatasetConfig),
                        ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),
-                       ("eval", EvalConfig)):
+                       ("eval", EvalConfig), ("split", SplitConfig)):
         fields = stage_overrides.pop(stage, {})
         unknown = set(fields) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -229,7 +245,7 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
         stages[stage] = cls(**fields)
     if stage_overrides:
         raise ConfigError(f"unknown config stage(s) {sorted(stage_overrides)}; valid: "
-                          "sac, data, world_model, meta_dt, eval")
+                          "sac, data, world_model, meta_dt, eval, split")
     stages["meta_dt"] = ALGOS.get(algo)(stages["meta_dt"])
     cfg = RunConfig(env=env, preset=preset, algo=algo, mode=mode, dataset=dataset, seed=seed,
                     num_seeds=num_seeds, **stages)
@@ -253,6 +269,8 @@ def validate(cfg: RunConfig) -> None:
     _check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
     for name, value in (("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
                         ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
+                        ("sac.envs_per_task", s.envs_per_task),
+                        ("sac.updates_per_iteration", s.updates_per_iteration),
                         ("sac.score_episodes", s.score_episodes),
                         ("sac.random_episodes", s.random_episodes),
                         ("data.episodes_per_task", d.episodes_per_task),
@@ -272,6 +290,11 @@ def validate(cfg: RunConfig) -> None:
            "in [0, sac.total_steps)", s.warmup_steps)
     _check(s.total_steps % s.save_every == 0, "sac.total_steps",
            "a multiple of sac.save_every", s.total_steps)
+    from envs import ENVS
+    round_steps = s.envs_per_task * ENVS.get(cfg.env).episode_len
+    _check(s.save_every % round_steps == 0, "sac.save_every",
+           f"a multiple of sac.envs_per_task x the episode length (= {round_steps})",
+           s.save_every)
     _check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
            "0 < low <= high < 1", (d.medium_low, d.medium_high))
     _check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
@@ -289,9 +312,16 @@ def validate(cfg: RunConfig) -> None:
     _check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)
     _check(m.steps % m.log_every == 0, "meta_dt.steps", "a multiple of meta_dt.log_every",
            m.steps)
+    _check(e.eval_every >= 0 and (e.eval_every == 0 or (e.eval_every % m.log_every == 0 and
+                                                        m.steps % e.eval_every == 0)),
+           "eval.eval_every", "0 or a multiple of meta_dt.log_every dividing meta_dt.steps",
+           e.eval_every)
     _check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
     _check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
            m.no_prompt_steps)
+    n_train = ENVS.get(cfg.env).n_train_tasks
+    _check(0 <= cfg.split.train_tasks <= n_train, "split.train_tasks",
+           f"in [0, {n_train}] (0 = all training tasks)", cfg.split.train_tasks)
     for lr_name, lr in (("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr)):
         _check(lr > 0, lr_name, "> 0", lr)
     _check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])

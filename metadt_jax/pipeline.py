@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 import platform
 import time
-from typing import Dict, List
+from typing import Callable, Dict, List, Optional
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +17,7 @@ import numpy as np
 import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import collect_datasets
-from metadt_jax.config import RunConfig, stage_hash
+from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 from metadt_jax.data.sampling import state_normalizer, target_return
 from metadt_jax.errors import ConfigError, NonFiniteError
@@ -28,6 +28,9 @@ from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
 from metadt_jax.train.world_model import make_world_model_train
 
 _WM_KEY, _DT_KEY, _EVAL_KEY = 1, 2, 3
+# A run's score per (seed, task) from its episode returns [..., episode]: zero-shot averages
+# independent episodes; few-shot scores its sequential episodes (`few_shot_score`).
+SCORES = {"zero_shot": lambda r: r.mean(-1), "few_shot": few_shot_score}
 
 
 def seed_keys(seeds: List[int], stream: int) -> jax.Array:
@@ -110,28 +113,38 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
 
 
 def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int],
-                       opts: LoopOptions = LoopOptions(), data_per_seed: bool = True):
+                       opts: LoopOptions = LoopOptions(), data_per_seed: bool = True,
+                       evaluate_test: Optional[Callable] = None):
     """Alg. 2 for every seed at once. dt_data has a leading seed axis if `data_per_seed`
-    (z from each seed's world model), else one copy serves every seed. Returns (params
-    [S, ...], mean loss of every log interval [n_logs, S])."""
-    mcfg = cfg.meta_dt
+    (z from each seed's world model), else one copy serves every seed. With `evaluate_test`
+    (params [S, ...] -> zero- and few-shot test returns [2, S]) and eval.eval_every > 0, both
+    are also measured every eval_every steps (the paper's curves). Returns (params [S, ...],
+    mean loss of every log interval [n_logs, S], test returns along training
+    [n_evals, 2, S])."""
+    mcfg, every = cfg.meta_dt, cfg.eval.eval_every
     _, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
                                       cfg.world_model.latent_dim, env.episode_len)
     state = jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY))
     run = jax.jit(jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None)),
                   static_argnums=2, donate_argnums=0)
     losses = jnp.full((mcfg.steps // mcfg.log_every, len(seeds)), jnp.nan)
+    n_evals = mcfg.steps // every if (every and evaluate_test is not None) else 0
+    curve = jnp.full((n_evals, len(MODES), len(seeds)), jnp.nan)
 
     def advance(carry, done, n):
-        state, losses = carry
+        state, losses, curve = carry
         state, loss = run(state, dt_data, n)
         _check_finite(cfg.algo, done + n, loss)
-        return (state, losses.at[done // mcfg.log_every].set(loss)), \
-            {"loss": float(np.mean(loss))}
+        metrics = {"loss": float(np.mean(loss))}
+        if n_evals and (done + n) % every == 0:
+            test_return = evaluate_test(state.params)
+            curve = curve.at[(done + n) // every - 1].set(test_return)
+            metrics.update({f"test_{m}": float(np.mean(r)) for m, r in zip(MODES, test_return)})
+        return (state, losses.at[done // mcfg.log_every].set(loss), curve), metrics
 
-    state, losses = run_resumable(
-        cfg.algo, mcfg.steps, mcfg.log_every, (state, losses), advance, opts)
-    return state.params, np.asarray(losses)
+    state, losses, curve = run_resumable(
+        cfg.algo, mcfg.steps, mcfg.log_every, (state, losses, curve), advance, opts)
+    return state.params, np.asarray(losses), np.asarray(curve)
 
 
 def needs_world_model(cfg: RunConfig) -> bool:
@@ -154,6 +167,8 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     dataset = ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)
     seconds["datasets"] = time.perf_counter() - t0
     train_ids, test_ids = dataset.train_ids, dataset.test_ids
+    if cfg.split.train_tasks:
+        train_ids = train_ids[:cfg.split.train_tasks]
     train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
     # Statistics for the policy come from training tasks only.
     normalizer = state_normalizer(train_data["observations"])
@@ -161,7 +176,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
 
     data_hash = dataset.metadata["generator"]["hash"]
     model_dir = os.path.join(cache, "models", f"{cfg.env}-{cfg.dataset}-{data_hash}")
-    wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, seeds)
+    wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, cfg.split, seeds)
     wm_dir = os.path.join(model_dir, f"world_model-{wm_hash}")
     t0 = time.perf_counter()
     wm_trainer = make_world_model_train(cfg.world_model, env.obs_dim)
@@ -181,52 +196,64 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         wm_params = None
     seconds["world_model"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo)
-    dt_dir = os.path.join(model_dir, f"transformer-{cfg.algo}-{dt_hash}")
     prepare = lambda p, data: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
                                                     data, normalizer, env.action_high,
                                                     env.rtg_scale)
     dt_model, dt_init, _ = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
                                               cfg.world_model.latent_dim, env.episode_len)
     dt_target = jax.eval_shape(jax.vmap(lambda k: dt_init(k).params), seed_keys(seeds, _DT_KEY))
+    # Evaluation (Alg. 4 / 5): test tasks and the evaluated training tasks in one batch, one
+    # compiled program per mode.
+    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_model, wm_model)
+    n_seeds = len(seeds)
+    split = env.task_split()
+    train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
+    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
+                                                                          train_eval_ids])))
+    eval_keys = seed_keys(seeds, _EVAL_KEY)
+    run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0)))
+                for m in MODES}
+
+    def policy_of(dt_params) -> PolicyParams:
+        return PolicyParams(dt_params, wm_params,
+                            jnp.broadcast_to(normalizer.mean, (n_seeds,) + normalizer.mean.shape),
+                            jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
+                            jnp.full(n_seeds, g_star))
+
+    def evaluate_test(dt_params) -> np.ndarray:
+        """Mean test return per mode and seed [2, S] (the training curve's points)."""
+        test_tasks = jax.tree.map(lambda x: x[:len(test_ids)], eval_tasks)
+        return np.stack([np.asarray(SCORES[m](run_eval[m](policy_of(dt_params), test_tasks,
+                                                          eval_keys))).mean(-1) for m in MODES])
+
+    t0 = time.perf_counter()
+    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
+    dt_dir = os.path.join(model_dir, f"transformer-{cfg.algo}-{dt_hash}")
     if has_checkpoint(dt_dir):
         dt_params, dt_meta = load_tree(dt_dir, dt_target, dt_hash)
-        losses = dt_meta["loss_curve"]
+        losses, curve = dt_meta["loss_curve"], dt_meta["test_return_curve"]
     else:
         if wm_params is None:   # no world model: one copy of the data serves every seed
             dt_data = jax.jit(lambda d: prepare(None, d))(train_data)
         else:
             dt_data = jax.jit(jax.vmap(prepare, in_axes=(0, None)))(wm_params, train_data)
-        dt_params, losses = train_transformers(cfg, env, dt_data, seeds, LoopOptions(
-            dt_dir + ".partial", dt_hash, checkpoint_every_s, progress, log_dir),
-            data_per_seed=wm_params is not None)
-        losses = losses.tolist()
+        dt_params, losses, curve = train_transformers(
+            cfg, env, dt_data, seeds, LoopOptions(dt_dir + ".partial", dt_hash,
+                                                  checkpoint_every_s, progress, log_dir),
+            data_per_seed=wm_params is not None, evaluate_test=evaluate_test)
+        losses, curve = losses.tolist(), curve.tolist()
         save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
-                                      "loss_curve": losses})
+                                      "loss_curve": losses, "test_return_curve": curve})
         remove(dt_dir + ".partial")
     seconds["meta_dt"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_model, wm_model)
-    evaluate = evaluator.zero_shot if cfg.mode == "zero_shot" else evaluator.few_shot
-    n_seeds = len(seeds)
-    policy = PolicyParams(dt_params, wm_params, jnp.broadcast_to(normalizer.mean, (n_seeds,) +
-                                                                 normalizer.mean.shape),
-                          jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
-                          jnp.full(n_seeds, g_star))
-    split = env.task_split()
-    train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
-    # Test tasks and the evaluated training tasks in one batch: one compiled program.
-    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
-                                                                          train_eval_ids])))
-    run_eval = jax.jit(jax.vmap(evaluate, in_axes=(0, None, 0)))
-    returns = np.asarray(run_eval(policy, eval_tasks, seed_keys(seeds, _EVAL_KEY)))
+    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params), eval_tasks, eval_keys))
     test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
     train_returns = returns[:, len(test_ids):]
     seconds["evaluation"] = time.perf_counter() - t0
 
-    score = (lambda r: few_shot_score(r)) if cfg.mode == "few_shot" else (lambda r: r.mean(-1))
+    score = SCORES[cfg.mode]
     test_per_seed_task = np.asarray(score(test_returns))                  # [S, task]
     test_per_seed = test_per_seed_task.mean(1)
     train_per_seed = np.asarray(score(train_returns)).mean(1)
@@ -247,6 +274,9 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             "train_tasks": float(dataset.episode_returns()[train_ids].mean()),
             "test_tasks": float(dataset.episode_returns()[test_ids].mean())},
         "meta_dt_loss_curve": losses,
+        "test_return_curve": {
+            "steps": [(i + 1) * cfg.eval.eval_every for i in range(len(curve))],
+            "per_seed": [point[MODES.index(cfg.mode)] for point in curve]},
         "stage_seconds": seconds,
         "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
         "host": platform.node(),

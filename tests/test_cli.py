@@ -100,6 +100,27 @@ def test_out_that_is_a_file(capsys, tmp_path):
                              "--cache", str(tmp_path / "c")], "is a file")
 
 
+def test_out_that_is_not_writable(capsys, tmp_path, monkeypatch):
+    """A read-only parent directory (simulated: the tests may run as root, who may write
+    anywhere, so os.access answers as it would for a normal user)."""
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if os.path.abspath(path) ==
+                        str(locked) else real_access(path, mode))
+    out = locked / "run"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
+                             "--cache", str(tmp_path / "c")], "is not writable")
+    assert not out.exists() and not (tmp_path / "c").exists()
+
+
+def test_out_under_a_file(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out",
+                             str(f / "run"), "--cache", str(tmp_path / "c")], "lies under the file")
+
+
 def _seed_cache_with(tmp_path, smoke_run, content_fn):
     _, cache, _, _ = smoke_run
     cfg = resolve("point_robot", "smoke")

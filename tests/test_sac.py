@@ -29,8 +29,7 @@ def test_sac_vmapped_over_tasks_runs_and_checkpoints():
     leaf = jax.tree.leaves(ckpts)[0]
     assert leaf.shape[:2] == (3, 4)
     assert int(carry.step[0]) == 80
-    finished = np.asarray(returns)[~np.isnan(np.asarray(returns))]
-    assert finished.size == 3 * 4                       # 80 steps = 4 episodes per task
+    assert returns.shape == (3, 4) and np.isfinite(np.asarray(returns)).all()  # 4 episodes
     # The policy changes after updates start.
     first = jax.tree.map(lambda x: x[:, 0], ckpts)
     last = jax.tree.map(lambda x: x[:, -1], ckpts)
@@ -50,3 +49,29 @@ def test_random_policy_rollout_matches_reward_formula():
     traj = rollout_episodes(env, random_policy(env), None, task, jax.random.key(0), 2)
     np.testing.assert_allclose(traj.rewards, -jnp.linalg.norm(traj.next_observations - 0.3,
                                                               axis=-1), rtol=1e-5)
+
+
+def test_parallel_envs_per_task_fill_the_buffer_in_lock_step():
+    """2 envs per task, 3 updates per iteration: 80 env steps = 2 rounds of 2 x 20-step
+    episodes; every buffer row is a real transition of the task (reward = -|s' - goal|)."""
+    env = envs.make("point_robot")
+    cfg = SACConfig(total_steps=80, warmup_steps=40, save_every=40, hidden=16, batch_size=16,
+                    envs_per_task=2, updates_per_iteration=3)
+    init, run_segments = make_sac(env, cfg)
+    tasks = env.sample_tasks(jax.random.key(0), 2)
+    carry = jax.vmap(init)(jax.random.split(jax.random.key(1), 2), tasks)
+    first_actor = carry.agent.actor
+    carry, ckpts, returns = jax.jit(jax.vmap(run_segments, in_axes=(0, None)),
+                                    static_argnums=1)(carry, 2)
+    assert int(carry.step[0]) == 80 and returns.shape == (2, 4)
+    goal = np.asarray(tasks["goal"])[:, None]
+    np.testing.assert_allclose(carry.buffer.rewards,
+                               -np.linalg.norm(np.asarray(carry.buffer.next_obs) - goal, axis=-1),
+                               rtol=1e-5)
+    # Two envs write alternate rows: row 2t is env 0 at time t, row 2t + 1 env 1; the next
+    # observation of env 0 at t is its observation at t + 1 within an episode.
+    obs, next_obs = np.asarray(carry.buffer.obs), np.asarray(carry.buffer.next_obs)
+    np.testing.assert_allclose(next_obs[:, 0:38:2], obs[:, 2:40:2])
+    # The first round (warm-up) did not update; the second did.
+    np.testing.assert_allclose(jax.tree.leaves(ckpts)[0][:, 0], jax.tree.leaves(first_actor)[0])
+    assert not np.allclose(jax.tree.leaves(ckpts)[0][:, 1], jax.tree.leaves(first_actor)[0])

@@ -26,12 +26,38 @@ def _data(n_tasks=4, n_episodes=5, T=10, seed=0):
 
 
 def test_prediction_error_by_hand():
-    pred = Prediction(jnp.array([1.0]), jnp.array([[1.0, 2.0]]))
+    pred = Prediction(jnp.array([1.0]), jnp.array([[1.0, 2.0]]), jnp.array(1.0),
+                      jnp.array([1.0, 1.0]))
     err = prediction_error(CFG, pred, jnp.array([3.0]), jnp.array([[0.0, 0.0]]))
     np.testing.assert_allclose(err, [4.0 + 1.0 + 4.0])
     only_r = prediction_error(dataclasses.replace(CFG, decoders="reward"), pred, jnp.array([3.0]),
                               jnp.array([[0.0, 0.0]]))
     np.testing.assert_allclose(only_r, [4.0])
+    # In standard units: reward std 2, state stds (1, 4): (2/2)^2 + (1/1)^2 + (2/4)^2.
+    scaled = pred._replace(reward_scale=jnp.array(2.0), obs_scale=jnp.array([1.0, 4.0]))
+    np.testing.assert_allclose(prediction_error(CFG, scaled, jnp.array([3.0]),
+                                                jnp.array([[0.0, 0.0]])), [1.0 + 1.0 + 0.25])
+
+
+def test_normalizer_uses_given_statistics_and_keeps_padding_zero():
+    data = _data()
+    trainer = make_world_model_train(CFG, 2)
+    params = trainer.init(jax.random.key(0), data).params
+    stats = params["normalizer"]
+    np.testing.assert_allclose(stats["obs_mean"], data["observations"].reshape(-1, 2).mean(0),
+                               rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(stats["reward_std"], data["rewards"].std(), rtol=1e-4)
+    # A context that is all padding encodes the same whatever the statistics; a real one not.
+    wm = trainer.model
+    ctx = all_contexts(data["observations"][0, 0], data["actions"][0, 0],
+                       data["rewards"][0, 0], data["next_observations"][0, 0], 4)
+    identity = {**params, "normalizer": {"obs_mean": jnp.zeros(2), "obs_std": jnp.ones(2),
+                                         "reward_mean": jnp.zeros(()),
+                                         "reward_std": jnp.ones(())}}
+    z_norm = wm.apply(params, ctx, method=wm.encode)
+    z_id = wm.apply(identity, ctx, method=wm.encode)
+    np.testing.assert_allclose(z_norm[0], z_id[0], rtol=1e-6)    # t = 0: no history
+    assert not np.allclose(z_norm[3], z_id[3])
 
 
 def test_training_lowers_loss_and_scan_matches_loop():

@@ -29,7 +29,8 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     sac = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
     checkpoints = jax.tree.map(lambda x: jnp.zeros((n_tasks, n_ckpt) + x.shape[1:], x.dtype),
                                sac.agent.actor)
-    returns = jnp.full((n_tasks, cfg.total_steps), jnp.nan)
+    episodes_per_ckpt = cfg.save_every // env.episode_len
+    returns = jnp.zeros((n_tasks, n_ckpt * episodes_per_ckpt))
     run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)
     write = jax.jit(lambda buf, new, at: jax.lax.dynamic_update_slice_in_dim(buf, new, at, 1))
 
@@ -37,17 +38,13 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
         sac, checkpoints, returns = carry
         sac, ckpt, ret = run(sac, n)
         checkpoints = jax.tree.map(lambda b, c: write(b, c, done), checkpoints, ckpt)
-        returns = write(returns, ret, done * cfg.save_every)
-        ret_np = np.asarray(ret)
-        recent = float(np.nanmean(ret_np)) if np.isfinite(ret_np).any() else float("nan")
-        return (sac, checkpoints, returns), {"episode_return": recent}
+        returns = write(returns, ret, done * episodes_per_ckpt)
+        return (sac, checkpoints, returns), {"episode_return": float(np.mean(np.asarray(ret)))}
 
     _, checkpoints, returns = run_resumable(
         "sac", n_ckpt, max(1, n_ckpt // 10), (sac, checkpoints, returns), advance, opts,
         unit="checkpoints")
-    returns = np.asarray(returns)
-    episode_returns = np.stack([r[~np.isnan(r)] for r in returns])
-    return checkpoints, episode_returns
+    return checkpoints, np.asarray(returns)
 
 
 def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key) -> np.ndarray:

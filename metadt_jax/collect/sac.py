@@ -76,7 +76,14 @@ class Agent(NamedTuple):
 
 def make_sac(env: Env, cfg: SACConfig):
     """(init(key, task) -> carry, run_segments(carry, n) -> (carry, actor checkpoints, returns)),
-    pure functions of one task; vmap both over tasks."""
+    pure functions of one task; vmap both over tasks.
+
+    Each task runs `envs_per_task` envs in lock step (every benchmark has a fixed horizon, so
+    their episodes start and end together and one reset per episode round suffices); after
+    each step of them come `updates_per_iteration` gradient updates. envs_per_task =
+    updates_per_iteration = 1 is the paper's one-env, one-update-per-step SAC; on MJX, where a
+    sequential step costs milliseconds whatever the batch, many envs per task and fewer
+    updates per env step reach the same return in far fewer sequential steps."""
     actor, critic = Actor(cfg.hidden, env.act_dim), TwinCritic(cfg.hidden)
     actor_tx, critic_tx = optax.adam(cfg.lr), optax.adam(cfg.lr)
     scale = env.action_high
@@ -109,16 +116,18 @@ def make_sac(env: Env, cfg: SACConfig):
         return Agent(optax.apply_updates(agent.actor, a_updates), critic_params, target_critic,
                      actor_opt, critic_opt)
 
+    n_envs, n_updates, horizon = cfg.envs_per_task, cfg.updates_per_iteration, env.episode_len
+    rounds_per_segment = cfg.save_every // (n_envs * horizon)
+
     class Carry(NamedTuple):
         agent: Agent
-        buffer: Buffer
-        state: object
-        episode_return: jax.Array
-        step: jax.Array
+        buffer: Buffer       # every one of the cfg.total_steps transitions of this task
+        task: object
+        step: jax.Array      # env steps taken on this task (all n_envs envs together)
         key: jax.Array
 
     def init(key, task) -> Carry:
-        k_actor, k_critic, k_reset, k_run = jax.random.split(key, 4)
+        k_actor, k_critic, k_run = jax.random.split(key, 3)
         dummy_obs, dummy_act = jnp.zeros(env.obs_dim), jnp.zeros(env.act_dim)
         actor_params = actor.init(k_actor, dummy_obs)
         critic_params = critic.init(k_critic, dummy_obs, dummy_act)
@@ -127,36 +136,52 @@ def make_sac(env: Env, cfg: SACConfig):
         n = cfg.total_steps
         buffer = Buffer(jnp.zeros((n, env.obs_dim)), jnp.zeros((n, env.act_dim)), jnp.zeros(n),
                         jnp.zeros((n, env.obs_dim)))
-        return Carry(agent, buffer, env.reset(k_reset, task), jnp.zeros(()),
-                     jnp.zeros((), jnp.int32), k_run)
+        return Carry(agent, buffer, task, jnp.zeros((), jnp.int32), k_run)
 
-    def env_step(carry: Carry, _):
-        agent, buffer, state, episode_return, step, key = carry
-        key, k_act, k_rand, k_reset, k_batch, k_update = jax.random.split(key, 6)
-        policy_action, _ = sample_action(actor, agent.actor, state.obs, k_act, scale)
-        action = jnp.where(step < cfg.warmup_steps, env.random_action(k_rand), policy_action)
-        next_state = env.step(state, action)
-        buffer = Buffer(buffer.obs.at[step].set(state.obs), buffer.actions.at[step].set(action),
-                        buffer.rewards.at[step].set(next_state.reward),
-                        buffer.next_obs.at[step].set(next_state.obs))
-        ids = jax.random.randint(k_batch, (cfg.batch_size,), 0, step + 1)
-        batch = jax.tree.map(lambda x: x[ids], buffer)
-        agent = jax.lax.cond(step >= cfg.warmup_steps, lambda a: update(a, batch, k_update),
-                             lambda a: a, agent)
-        episode_return = episode_return + next_state.reward
-        finished = next_state.done
-        reset_state = env.reset(k_reset, state.task)
-        state = jax.tree.map(lambda r, s: jnp.where(finished, r, s), reset_state, next_state)
-        return Carry(agent, buffer, state, jnp.where(finished, 0.0, episode_return), step + 1,
-                     key), jnp.where(finished, episode_return, jnp.nan)
+    def iteration(inner, _):
+        """One step of all n_envs envs of the task, then n_updates gradient updates."""
+        carry, states = inner
+        agent, buffer, task, step, key = carry
+        key, k_act, k_rand, k_batch, k_update = jax.random.split(key, 5)
+        policy_actions, _ = sample_action(actor, agent.actor, states.obs, k_act, scale)
+        random_actions = jax.vmap(env.random_action)(jax.random.split(k_rand, n_envs))
+        actions = jnp.where(step < cfg.warmup_steps, random_actions, policy_actions)
+        next_states = jax.vmap(env.step)(states, actions)
+        # step is a multiple of n_envs and total_steps of n_envs * horizon: no wrap-around
+        # inside one write.
+        write = lambda buf, rows: jax.lax.dynamic_update_slice_in_dim(buf, rows, step, 0)
+        buffer = Buffer(write(buffer.obs, states.obs), write(buffer.actions, actions),
+                        write(buffer.rewards, next_states.reward),
+                        write(buffer.next_obs, next_states.obs))
+        step = step + n_envs
+
+        def updates(agent):
+            def one(agent, keys):
+                ids = jax.random.randint(keys[0], (cfg.batch_size,), 0, step)
+                return update(agent, jax.tree.map(lambda x: x[ids], buffer), keys[1]), None
+            keys = jax.random.split(k_batch, (n_updates, 2))
+            return jax.lax.scan(one, agent, keys)[0]
+
+        agent = jax.lax.cond(step > cfg.warmup_steps, updates, lambda a: a, agent)
+        return (Carry(agent, buffer, task, step, key), next_states), next_states.reward
+
+    def episode_round(carry: Carry, _):
+        """Reset the task's n_envs envs and run them for one (fixed-length) episode:
+        returns the carry and the n_envs episode returns."""
+        key, k_reset = jax.random.split(carry.key)
+        states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs),
+                                                          carry.task)
+        (carry, _), rewards = jax.lax.scan(iteration, (carry._replace(key=key), states), None,
+                                           horizon)
+        return carry, rewards.sum(0)
 
     def run_segments(carry: Carry, n_segments: int):
-        """n_segments x save_every env steps (one update each after warm-up); returns the carry,
-        the actor after each segment ([n_segments, ...]) and the returns of episodes that ended
-        ([n_segments * save_every], NaN where none ended)."""
+        """n_segments x save_every env steps; returns the carry, the actor after each segment
+        ([n_segments, ...]) and the training episode returns
+        ([n_segments * save_every / horizon], in order)."""
         def segment(carry, _):
-            carry, finished_returns = jax.lax.scan(env_step, carry, None, cfg.save_every)
-            return carry, (carry.agent.actor, finished_returns)
+            carry, returns = jax.lax.scan(episode_round, carry, None, rounds_per_segment)
+            return carry, (carry.agent.actor, returns.reshape(-1))
 
         carry, (checkpoints, returns) = jax.lax.scan(segment, carry, None, n_segments)
         return carry, checkpoints, returns.reshape(-1)

@@ -27,7 +27,7 @@ from metadt_jax.io import atomic_path
 
 FORMAT_VERSION = 1
 ARRAY_NAMES = ("observations", "actions", "rewards", "next_observations", "terminals")
-_DTYPES = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
+DTYPES = {"observations": np.float32, "actions": np.float32, "rewards": np.float32,
            "next_observations": np.float32, "terminals": np.bool_}
 _REQUIRED_METADATA = ("format_version", "env", "dataset_type", "obs_dim", "act_dim",
                       "episode_len", "split", "return_stats", "generator", "sha256")
@@ -71,7 +71,7 @@ def _sha256(array: np.ndarray) -> str:
 
 def make_dataset(arrays: Dict[str, np.ndarray], *, env, dataset_type: str, split_json: dict,
                  generator: dict, extra: Optional[dict] = None) -> OfflineDataset:
-    arrays = {name: np.asarray(arrays[name], dtype=_DTYPES[name]) for name in ARRAY_NAMES}
+    arrays = {name: np.asarray(arrays[name], dtype=DTYPES[name]) for name in ARRAY_NAMES}
     metadata = {
         "format_version": FORMAT_VERSION, "env": env.name, "dataset_type": dataset_type,
         "obs_dim": env.obs_dim, "act_dim": env.act_dim, "episode_len": env.episode_len,
@@ -117,11 +117,7 @@ def load_dataset(path: str, *, env=None, dataset_type: Optional[str] = None) -> 
     except Exception as err:  # zip, zlib, json and npy decoders raise many types on bad bytes
         raise DatasetError(f"dataset {path} is corrupt or truncated ({type(err).__name__}: "
                            f"{str(err)[:120]})") from None
-    _check_metadata(path, metadata)
-    if metadata["format_version"] != FORMAT_VERSION:
-        raise DatasetError(f"dataset {path} has format version {metadata['format_version']!r}; "
-                           f"this metadt-jax reads version {FORMAT_VERSION}: regenerate it")
-    _check_arrays(path, metadata, arrays)
+    validate_dataset(path, OfflineDataset(metadata=metadata, **arrays))
     if env is not None:
         expected = (env.name, env.obs_dim, env.act_dim, env.episode_len)
         found = (metadata["env"], metadata["obs_dim"], metadata["act_dim"],
@@ -138,6 +134,17 @@ def load_dataset(path: str, *, env=None, dataset_type: Optional[str] = None) -> 
         raise DatasetError(f"dataset {path} is of type {metadata['dataset_type']!r}; this run "
                            f"needs {dataset_type!r}")
     return OfflineDataset(metadata=metadata, **arrays)
+
+
+def validate_dataset(path: str, dataset: OfflineDataset) -> None:
+    """Metadata, format version, shapes, dtypes, checksums and the split; raises DatasetError
+    naming `path` (a file, or any label of where the dataset came from)."""
+    metadata = dataset.metadata
+    _check_metadata(path, metadata)
+    if metadata["format_version"] != FORMAT_VERSION:
+        raise DatasetError(f"dataset {path} has format version {metadata['format_version']!r}; "
+                           f"this metadt-jax reads version {FORMAT_VERSION}: regenerate it")
+    _check_arrays(path, metadata, {name: getattr(dataset, name) for name in ARRAY_NAMES})
 
 
 def _check_metadata(path: str, metadata: Any) -> None:
@@ -172,8 +179,8 @@ def _check_arrays(path: str, metadata: dict, arrays: Dict[str, np.ndarray]) -> N
         if array.shape != shape:
             raise DatasetError(f"dataset {path}: {name} must have shape {shape}; got "
                                f"{array.shape}")
-        if array.dtype != _DTYPES[name]:
-            raise DatasetError(f"dataset {path}: {name} must be {np.dtype(_DTYPES[name])}; got "
+        if array.dtype != DTYPES[name]:
+            raise DatasetError(f"dataset {path}: {name} must be {np.dtype(DTYPES[name])}; got "
                                f"{array.dtype}")
         if metadata["sha256"].get(name) != _sha256(array):
             raise DatasetError(f"dataset {path}: {name} does not match its recorded checksum")

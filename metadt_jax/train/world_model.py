@@ -17,7 +17,7 @@ import optax
 
 from metadt_jax.config import WorldModelConfig
 from metadt_jax.data.sampling import context_window
-from metadt_jax.models.world_model import WorldModel, prediction_error
+from metadt_jax.models.world_model import WorldModel, prediction_error, with_statistics
 
 VALID_SAMPLES = 8192
 
@@ -68,7 +68,8 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int):
     def init(key, data) -> WMTrainState:
         k_init, k_run = jax.random.split(key)
         ctx, obs, act, rew, nxt = _transition_batch(data, 0, 0, 0, cfg.context_horizon)
-        params = model.init(k_init, ctx, obs, act, nxt)
+        params = with_statistics(cfg, model.init(k_init, ctx, obs, act, nxt),
+                                 data["observations"], data["rewards"])
         return WMTrainState(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
 
     def run(state: WMTrainState, data, n_steps: int):

@@ -1,0 +1,206 @@
+"""python -m experiments.report DIR: tables and curves from every finished run under DIR.
+
+Finds each results.json below DIR (a sweep or any tree of runs) and writes DIR/report.md:
+per (dataset, mode) a table in the paper's layout, envs as rows and algorithms as columns,
+mean ± standard error over seeds with the paper's figure beside ours
+(experiments/paper_results.json, copied from the paper's tables), and a table per
+hyperparameter study. Runs trained with eval.eval_every > 0 also get return curves,
+DIR/curves/<env>-<dataset>-<mode>.png: the mean over seeds with a 95% bootstrap confidence
+interval (seeds resampled with replacement) against training steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import defaultdict
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+PAPER_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_results.json")
+ALGO_ORDER = ("meta_dt", "prompt_dt", "generalized_dt", "corro", "csro", "dt", "wo_context",
+              "wo_com", "wo_prompt")
+STUDY_FIELDS = {"context_horizon": ("world_model", "context_horizon_h"),
+                "prompt_len": ("meta_dt", "prompt_length_k"),
+                "train_tasks": ("split", "num_train_tasks")}
+
+
+def bootstrap_indices(n_samples: int, n_boot: int = 2000, seed: int = 0) -> np.ndarray:
+    """[n_boot, n_samples] indices drawn with replacement."""
+    return np.random.default_rng(seed).integers(0, n_samples, size=(n_boot, n_samples))
+
+
+def bootstrap_ci(samples: np.ndarray, indices: np.ndarray, level: float = 0.95
+                 ) -> Tuple[np.ndarray, np.ndarray]:
+    """Percentile bootstrap CI of the mean over axis 0: samples [S, ...], indices
+    [B, S] -> (low, high), each [...]."""
+    means = samples[indices].mean(1)                               # [B, ...]
+    tail = (1 - level) / 2 * 100
+    return np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+
+
+def find_runs(root: str) -> List[dict]:
+    runs = []
+    for directory, _, files in os.walk(root):
+        if "results.json" in files:
+            path = os.path.join(directory, "results.json")
+            try:
+                with open(path) as f:
+                    result = json.load(f)
+            except (OSError, ValueError):
+                print(f"[report] skipping unreadable {path}", file=sys.stderr)
+                continue
+            result["_dir"] = directory
+            runs.append(result)
+    return runs
+
+
+def study_of(run: dict) -> Optional[Tuple[str, int]]:
+    """(study name, value) when the run's directory names one (sweep --study), else None."""
+    leaf = os.path.basename(run["_dir"])
+    field, sep, value = leaf.partition("=")
+    if sep and field in STUDY_FIELDS:
+        return field, int(value)
+    return None
+
+
+def paper_figure(paper: dict, run_key: Tuple[str, str, str, str]) -> Optional[Tuple[float, float]]:
+    env, dataset, mode, algo = run_key
+    table = paper.get(f"{mode}_{dataset}", {}).get(env, {})
+    if algo in table:
+        return tuple(table[algo])
+    if mode == "few_shot" and dataset == "medium":
+        return tuple(paper["ablation_medium"].get(env, {}).get(algo, ())) or None
+    return None
+
+
+def _cell(mean: float, se: float, paper: Optional[Tuple[float, float]]) -> str:
+    ours = f"{mean:.2f} ± {se:.2f}"
+    return f"{ours} ({paper[0]:.2f} ± {paper[1]:.2f})" if paper else f"{ours} (–)"
+
+
+def main_tables(runs: List[dict], paper: dict) -> List[str]:
+    groups: Dict[Tuple[str, str], Dict[str, Dict[str, dict]]] = defaultdict(lambda: defaultdict(dict))
+    for r in runs:
+        if study_of(r) is None:
+            groups[(r["dataset"], r["mode"])][r["env"]][r["algo"]] = r
+    lines = []
+    for (dataset, mode), by_env in sorted(groups.items()):
+        algos = [a for a in ALGO_ORDER if any(a in row for row in by_env.values())]
+        lines += [f"### {dataset}, {mode.replace('_', '-')}: test return, ours (paper)", "",
+                  "| env | " + " | ".join(algos) + " |", "|---" * (len(algos) + 1) + "|"]
+        for env, row in sorted(by_env.items()):
+            cells = []
+            for algo in algos:
+                r = row.get(algo)
+                cells.append(_cell(r["test_return_mean"], r["test_return_se"],
+                                   paper_figure(paper, (env, dataset, mode, algo)))
+                             if r else "–")
+            lines.append(f"| {env} | " + " | ".join(cells) + " |")
+        seeds = sorted({len(r["seeds"]) for row in by_env.values() for r in row.values()})
+        lines += ["", f"Seeds per run: {', '.join(map(str, seeds))}; ± is the standard error "
+                      "over seeds of the mean test-task return.", ""]
+    return lines
+
+
+def study_tables(runs: List[dict], paper: dict) -> List[str]:
+    groups: Dict[Tuple[str, str, str, str, str], Dict[int, dict]] = defaultdict(dict)
+    for r in runs:
+        study = study_of(r)
+        if study is not None:
+            groups[(study[0], r["env"], r["dataset"], r["mode"], r["algo"])][study[1]] = r
+    lines = []
+    for (field, env, dataset, mode, algo), by_value in sorted(groups.items()):
+        paper_study = paper["hyperparameters_meta_dt_few_shot_medium"].get(
+            STUDY_FIELDS[field][1], {})
+        values = paper_study.get("values", [])
+        figures = paper_study.get(env, []) if (algo, dataset, mode) == (
+            "meta_dt", "medium", "few_shot") else []
+        lines += [f"### {field} study: {env} {dataset} {algo} {mode.replace('_', '-')}", "",
+                  f"| {field} | ours | paper |", "|---|---|---|"]
+        for value, r in sorted(by_value.items()):
+            fig = figures[values.index(value)] if value in values and figures else None
+            lines.append(f"| {value} | {r['test_return_mean']:.2f} ± {r['test_return_se']:.2f} | "
+                         + (f"{fig[0]:.2f} ± {fig[1]:.2f}" if fig else "–") + " |")
+        lines.append("")
+    return lines
+
+
+def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
+    """One PNG per (env, dataset, mode) with a curve per algorithm; returns the file names."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from metadt_jax.io import atomic_path
+    groups: Dict[Tuple[str, str, str], List[dict]] = defaultdict(list)
+    for r in runs:
+        curve = r.get("test_return_curve", {})
+        if study_of(r) is None and curve.get("steps"):
+            groups[(r["env"], r["dataset"], r["mode"])].append(r)
+    written = []
+    for (env, dataset, mode), group in sorted(groups.items()):
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for r in sorted(group, key=lambda r: ALGO_ORDER.index(r["algo"])
+                        if r["algo"] in ALGO_ORDER else 99):
+            steps = np.asarray(r["test_return_curve"]["steps"])
+            per_seed = np.asarray(r["test_return_curve"]["per_seed"]).T     # [S, n_points]
+            low, high = bootstrap_ci(per_seed, bootstrap_indices(per_seed.shape[0]))
+            ax.plot(steps, per_seed.mean(0), label=r["algo"])
+            ax.fill_between(steps, low, high, alpha=0.2)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel("test return")
+        ax.set_title(f"{env} {dataset} {mode.replace('_', '-')}")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        name = f"{env}-{dataset}-{mode}.png"
+        os.makedirs(os.path.join(out_dir, "curves"), exist_ok=True)
+        with atomic_path(os.path.join(out_dir, "curves", name)) as tmp:
+            fig.savefig(tmp, format="png", dpi=120)
+        plt.close(fig)
+        written.append(name)
+    return written
+
+
+def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
+    """Writes root/report.md (and root/curves/*.png); returns the markdown."""
+    from metadt_jax.errors import ConfigError
+    from metadt_jax.io import write_text
+    if not os.path.isdir(root):
+        raise ConfigError(f"{root} is not a directory of runs")
+    runs = find_runs(root)
+    if not runs:
+        raise ConfigError(f"no results.json under {root}: nothing to report")
+    with open(paper_path) as f:
+        paper = json.load(f)
+    curves = plot_curves(runs, root)
+    lines = [f"# Results under {os.path.basename(os.path.abspath(root))}", "",
+             f"{len(runs)} runs. Devices: "
+             f"{', '.join(sorted({r.get('device', '?') for r in runs}))}.", ""]
+    lines += main_tables(runs, paper) + study_tables(runs, paper)
+    if curves:
+        lines += ["## Curves (mean over seeds, 95% bootstrap CI)", ""]
+        lines += [f"![{c}](curves/{c})" for c in curves] + [""]
+    text = "\n".join(lines)
+    write_text(os.path.join(root, "report.md"), text)
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("dir", help="a sweep directory or any directory holding runs")
+    p.add_argument("--paper", default=PAPER_RESULTS, help="the paper's tables (JSON)")
+    args = p.parse_args(argv)
+    from metadt_jax.errors import USER_ERRORS
+    try:
+        print(build_report(args.dir, args.paper))
+    except (OSError, ValueError, *USER_ERRORS) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""experiments.report on a fixture of run outputs, and its bootstrap CI by hand."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments.report import bootstrap_ci, bootstrap_indices, build_report, main
+
+
+def test_bootstrap_ci_by_hand():
+    samples = np.array([1.0, 2.0, 3.0, 10.0])
+    indices = np.array([[0, 0, 0, 0],     # mean 1
+                        [0, 1, 2, 3],     # 4
+                        [3, 3, 3, 3],     # 10
+                        [1, 2, 1, 2],     # 2.5
+                        [0, 3, 0, 3]])    # 5.5
+    low, high = bootstrap_ci(samples, indices, level=0.5)
+    # Means sorted: 1, 2.5, 4, 5.5, 10; 25th / 75th percentiles by linear interpolation.
+    assert low == pytest.approx(2.5) and high == pytest.approx(5.5)
+    # Per time step over a [S, T] sample.
+    curves = np.stack([samples, 2 * samples], 1)
+    low2, high2 = bootstrap_ci(curves, indices, level=0.5)
+    np.testing.assert_allclose(low2, [2.5, 5.0])
+    np.testing.assert_allclose(high2, [5.5, 11.0])
+    idx = bootstrap_indices(4, n_boot=3, seed=1)
+    assert idx.shape == (3, 4) and idx.min() >= 0 and idx.max() < 4
+
+
+def _write_run(root, env, dataset, algo, mode, per_seed, curve=None, study=None):
+    parts = [root, env, dataset, algo, mode] + ([study] if study else [])
+    d = os.path.join(*parts)
+    os.makedirs(d)
+    per_seed = np.asarray(per_seed, float)
+    result = {"env": env, "dataset": dataset, "algo": algo, "mode": mode,
+              "seeds": list(range(len(per_seed))), "device": "cpu:cpu",
+              "test_return_mean": per_seed.mean(),
+              "test_return_se": per_seed.std(ddof=1) / np.sqrt(len(per_seed)),
+              "test_return_curve": {"steps": [], "per_seed": []}}
+    if curve is not None:
+        result["test_return_curve"] = {"steps": [100, 200, 300], "per_seed": curve}
+    with open(os.path.join(d, "results.json"), "w") as f:
+        json.dump(result, f)
+
+
+def test_report_reproduces_the_table(tmp_path):
+    root = str(tmp_path / "sweep")
+    curve = [[-20.0, -21.0, -19.0], [-15.0, -14.0, -16.0], [-11.0, -10.0, -12.0]]
+    _write_run(root, "point_robot", "medium", "meta_dt", "few_shot", [-9.0, -10.0, -11.0],
+               curve=curve)
+    _write_run(root, "point_robot", "medium", "dt", "few_shot", [-15.0, -17.0, -16.0],
+               curve=curve)
+    _write_run(root, "point_robot", "medium", "meta_dt", "zero_shot", [-10.0, -10.0, -10.0])
+    _write_run(root, "point_robot", "medium", "meta_dt", "few_shot", [-11.0, -11.5, -12.0],
+               study="context_horizon=6")
+    text = build_report(root)
+    assert "| env | meta_dt | dt |" in text
+    # Ours: mean -10, se 1/sqrt(3) = 0.58; the paper: -10.18 ± 0.18 (few-shot) and the
+    # ablation table's DT -17.04 ± 0.17.
+    assert "| point_robot | -10.00 ± 0.58 (-10.18 ± 0.18) | -16.00 ± 0.58 (-17.04 ± 0.17) |" \
+        in text
+    assert "| point_robot | -10.00 ± 0.00 (-10.70 ± 0.30) |" in text
+    assert "| 6 | -11.50 ± 0.29 | -11.08 ± 0.11 |" in text
+    png = os.path.join(root, "curves", "point_robot-medium-few_shot.png")
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert open(os.path.join(root, "report.md")).read() == text
+
+
+def test_report_errors(tmp_path, capsys):
+    assert main([str(tmp_path / "missing")]) == 2
+    assert main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: no results.json under")
