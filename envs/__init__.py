@@ -5,7 +5,8 @@ from envs.registry import Registry, UnknownNameError
 ENVS = Registry("env")
 ENVS.register("point_robot", "envs.point_robot:PointRobot")
 for _name, _cls in (("cheetah_vel", "CheetahVel"), ("cheetah_dir", "CheetahDir"),
-                    ("ant_dir", "AntDir"), ("hopper_param", "HopperParam"),
+                    ("ant_dir", "AntDir"), ("ant_dir_ood", "AntDirOOD"),
+                    ("hopper_param", "HopperParam"),
                     ("walker_param", "WalkerParam")):
     ENVS.register(_name, f"envs.mjx_locomotion:{_cls}")
 

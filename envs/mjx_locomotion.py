@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.base import Env, State
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
 
 
 def gym_model_path(name: str) -> str:
@@ -181,6 +181,23 @@ class AntDir(MJXLocomotion):
             cfrc = mjx.rne_postconstraint(self.mjx_model, after).cfrc_ext
             reward -= self.contact_cost_weight * jnp.sum(jnp.square(jnp.clip(cfrc, -1, 1)))
         return reward
+
+
+class AntDirOOD(AntDir):
+    """The paper's out-of-distribution split (App. G): training directions U[0, 1.5π],
+    test directions U[1.5π, 2π]."""
+    name = "ant_dir_ood"
+    train_max_angle = 1.5 * np.pi
+
+    def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
+        k_train, k_test = jax.random.split(jax.random.key(seed))
+        train = jax.random.uniform(k_train, (self.n_train_tasks,), maxval=self.train_max_angle)
+        test = jax.random.uniform(k_test, (self.n_test_tasks,), minval=self.train_max_angle,
+                                  maxval=2 * np.pi)
+        n = self.n_train_tasks + self.n_test_tasks
+        return TaskSplit(tasks={"angle": np.asarray(jnp.concatenate([train, test]))},
+                         train_ids=np.arange(self.n_train_tasks),
+                         test_ids=np.arange(self.n_train_tasks, n), seed=seed)
 
 
 PARAM_FIELDS = {"body_mass": 1.5, "body_inertia": 1.5, "geom_friction": 1.5, "dof_damping": 1.3}

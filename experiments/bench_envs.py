@@ -28,10 +28,10 @@ def _time(fn, *args, repeats: int) -> float:
     return best
 
 
-def bench_env(name: str, batch: int, steps: int, repeats: int) -> dict:
+def bench_env(name: str, batch: int, steps: int, repeats: int, physics: str = "fast") -> dict:
     import envs
     from mujoco import mjx
-    env = envs.make(name)
+    env = envs.make(name, physics=physics)
     keys = jax.random.split(jax.random.key(0), batch)
     tasks = env.sample_tasks(jax.random.key(1), batch)
     states = jax.jit(jax.vmap(env.reset))(keys, tasks)
@@ -56,7 +56,7 @@ def bench_env(name: str, batch: int, steps: int, repeats: int) -> dict:
     t_raw = _time(jax.jit(raw), states.physics, jax.random.key(2), repeats=repeats)
     n = batch * steps
     return {"env": name, "batch": batch, "steps": steps, "project_steps_per_s": n / t_project,
-            "raw_mjx_steps_per_s": n / t_raw, "ratio": t_raw / t_project,
+            "raw_mjx_steps_per_s": n / t_raw, "ratio": t_raw / t_project, "physics": physics,
             "device": jax.devices()[0].device_kind}
 
 
@@ -67,18 +67,23 @@ def main(argv=None) -> int:
     p.add_argument("--batches", default="1024,8192")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--physics", default="fast", help="fast (default) or exact (README)")
     args = p.parse_args(argv)
     from envs import ENVS, UnknownNameError
     try:
         names = [ENVS.check(n) for n in args.envs.split(",")]
         batches = [int(b) for b in args.batches.split(",")]
+        from envs.mjx_locomotion import PHYSICS
+        if args.physics not in PHYSICS:
+            raise ValueError(f"--physics must be one of {', '.join(PHYSICS)}; got "
+                             f"{args.physics!r}")
     except (UnknownNameError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     rows = []
     for name in names:
         for batch in batches:
-            row = bench_env(name, batch, args.steps, args.repeats)
+            row = bench_env(name, batch, args.steps, args.repeats, args.physics)
             print(json.dumps(row), flush=True)
             rows.append(row)
     print("\n| env | batch | project env steps/s | raw mjx env steps/s | ratio | device |")

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", default="30", metavar="SECONDS",
                    help="save the state of long stages this often, so a killed run resumes "
                         "when restarted with the same command (default 30)")
+    p.add_argument("--devices", default="1",
+                   help="split world-model and Meta-DT batches over this many devices "
+                        "(data parallel; 0 = all; default 1)")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -83,6 +86,7 @@ def main(argv=None) -> int:
     from metadt_jax.errors import USER_ERRORS
     try:
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
+        devices = _int("devices", args.devices)
         try:
             checkpoint_every = float(args.checkpoint_every)
         except ValueError:
@@ -100,7 +104,7 @@ def main(argv=None) -> int:
             "runs", f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed{cfg.seed}")
         from metadt_jax.pipeline import run
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
-                      checkpoint_every_s=checkpoint_every)
+                      checkpoint_every_s=checkpoint_every, devices=devices)
     except (UsageError, *USER_ERRORS) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -88,8 +88,16 @@ class MetaDTConfig:
     z_layout: str = "token"        # paper: own z token (3k + 4K tokens); original: "fused"
     prompt_selection: str = "argmax"   # paper: argmax; original: "proportional"; "random" = w/o_com
     demo_trajectories: int = 5     # top-return trajectories per training task form D_demo
+    # Where test-time prompts come from: the agent's own episodes (Meta-DT, Alg. 4) or the
+    # test task's expert demonstrations (Prompt-DT's protocol; few-shot only).
+    prompt_source: str = "own_rollouts"
+    # The return slot of each step: return-to-go (DT) or Generalized DT's normalised histogram
+    # of future rewards over `histogram_bins` bins of the training-task reward range.
+    return_token: str = "rtg"
+    histogram_bins: int = 30
     prompt_dropout: float = 0.2    # fraction of training samples without prompt (for zero-shot)
     no_prompt_steps: int = 0       # original: the first 20k steps train without a prompt
+    compute_dtype: str = "float32"  # "bfloat16": mixed-precision blocks (float32 params)
     log_every: int = 1000
 
 
@@ -135,6 +143,9 @@ CHOICES = {
     "decoders": ("both", "reward", "transition"),
     "z_layout": ("token", "fused"),
     "prompt_selection": ("argmax", "proportional", "random"),
+    "prompt_source": ("own_rollouts", "expert_demos"),
+    "return_token": ("rtg", "histogram"),
+    "compute_dtype": ("float32", "bfloat16"),
     "target_return": ("train_task_best_mean", "train_task_best_max"),
 }
 
@@ -142,6 +153,11 @@ CHOICES = {
 ALGOS = Registry("algo")
 ALGOS.register("meta_dt", lambda c: c)
 ALGOS.register("dt", lambda c: dataclasses.replace(c, use_context=False, use_prompt=False))
+ALGOS.register("prompt_dt", lambda c: dataclasses.replace(
+    c, use_context=False, use_prompt=True, prompt_selection="random",
+    prompt_source="expert_demos"))
+ALGOS.register("generalized_dt", lambda c: dataclasses.replace(
+    c, use_context=False, use_prompt=False, return_token="histogram"))
 ALGOS.register("wo_context", lambda c: dataclasses.replace(c, use_context=False))
 ALGOS.register("wo_com", lambda c: dataclasses.replace(c, prompt_selection="random"))
 ALGOS.register("wo_prompt", lambda c: dataclasses.replace(c, use_prompt=False))
@@ -210,7 +226,8 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
 
 # (SAC warm-up steps, Meta-DT learning rate, Meta-DT steps): paper Tables 4 and 6, Medium.
 for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000), "cheetah_dir": (10000, 6e-6, 100000),
-                    "ant_dir": (2000, 5e-5, 500000), "hopper_param": (10000, 5e-5, 100000),
+                    "ant_dir": (2000, 5e-5, 500000), "ant_dir_ood": (2000, 5e-5, 500000),
+                    "hopper_param": (10000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000)}.items():
     _ENV_PRESETS[_env] = _mujoco_presets(*_args)
 for _name in ("paper", "default", "smoke"):
@@ -327,6 +344,10 @@ def validate(cfg: RunConfig) -> None:
     _check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
     _check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
     _check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])
+    _check_choice("meta_dt.prompt_source", m.prompt_source, CHOICES["prompt_source"])
+    _check_choice("meta_dt.return_token", m.return_token, CHOICES["return_token"])
+    _check_choice("meta_dt.compute_dtype", m.compute_dtype, CHOICES["compute_dtype"])
+    _check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
     _check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
 
 

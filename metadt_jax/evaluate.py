@@ -12,10 +12,11 @@ import jax.numpy as jnp
 
 from envs.base import Env
 from metadt_jax.config import EvalConfig, MetaDTConfig, WorldModelConfig
-from metadt_jax.data.sampling import context_window, gather_window, return_to_go, window_indices
+from metadt_jax.data.sampling import (context_window, future_reward_histograms, gather_window,
+                                      past_reward_histogram, return_to_go, window_indices)
 from metadt_jax.models.transformer import Segment
 from metadt_jax.prompt import prompt_window_sums, select_prompt_start
-from metadt_jax.train.meta_dt import prompt_segment
+from metadt_jax.train.meta_dt import prompt_segment, return_shape
 
 
 class PolicyParams(NamedTuple):
@@ -25,15 +26,18 @@ class PolicyParams(NamedTuple):
     obs_mean: jax.Array       # [obs_dim] from training tasks
     obs_std: jax.Array        # [obs_dim]
     target_return: jax.Array  # [] G*, from training tasks
+    reward_edges: jax.Array   # [bins + 1] histogram bins over training-task rewards
 
 
 class DemoBank(NamedTuple):
-    """D_demo of one test task: the agent's own finished episodes (Alg. 4 line 11)."""
-    rtg: jax.Array        # [N, T] scaled return-to-go
+    """Trajectories a test task's prompts (or Generalized DT's reference statistics) come
+    from: the agent's own finished episodes (Alg. 4 line 11) or, for Prompt-DT and
+    Generalized DT few-shot, the task's expert demonstrations."""
+    rtg: jax.Array        # [N, T] scaled return-to-go, or [N, T, bins] future-reward histograms
     obs: jax.Array        # [N, T, obs_dim] normalised
     actions: jax.Array    # [N, T, act_dim] in [-1, 1]
     window_sums: jax.Array  # [N, T - k + 1] world-model error of every prompt window
-    count: jax.Array      # [] episodes stored
+    count: jax.Array      # [] trajectories stored
 
 
 class Episode(NamedTuple):
@@ -45,10 +49,11 @@ class Episode(NamedTuple):
 
 
 class Evaluator(NamedTuple):
-    zero_shot: Callable      # (params, tasks, key) -> returns [n_tasks, zero_shot_episodes]
-    few_shot: Callable       # (params, tasks, key) -> returns [n_tasks, few_shot_episodes]
+    zero_shot: Callable      # (params, tasks, key, demos) -> returns [n_tasks, episodes]
+    few_shot: Callable       # (params, tasks, key, demos) -> returns [n_tasks, episodes]
     run_episode: Callable    # (params, task, key, bank) -> Episode
     empty_bank: Callable     # (n) -> DemoBank with room for n episodes
+    demo_bank: Callable      # (params, observations, actions, rewards) -> DemoBank
 
 
 def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
@@ -56,13 +61,24 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
     T, K, k, h = env.episode_len, dt_cfg.seq_len, dt_cfg.prompt_len, wm_cfg.context_horizon
     latent = wm_cfg.latent_dim
     high, scale = env.action_high, env.rtg_scale
+    histogram = dt_cfg.return_token == "histogram"
+    demo_prompts = dt_cfg.prompt_source == "expert_demos"
+
+    def returns_of(params: PolicyParams, rewards):
+        """The return slot of a finished trajectory: [T] -> [T] or [T, bins]."""
+        if histogram:
+            return future_reward_histograms(rewards, params.reward_edges)
+        return return_to_go(rewards) / scale
 
     def run_episode(params: PolicyParams, task, key, bank: DemoBank) -> Episode:
-        k_reset, k_steps = jax.random.split(key)
+        k_reset, k_reference, k_steps = jax.random.split(key, 3)
         state = env.reset(k_reset, task)
         bufs = dict(obs=jnp.zeros((T + 1, env.obs_dim)), act=jnp.zeros((T, env.act_dim)),
-                    rew=jnp.zeros(T), rtg=jnp.zeros(T), z=jnp.zeros((T, latent)))
-        prompt_on = (bank.count > 0).astype(jnp.float32)
+                    rew=jnp.zeros(T), rtg=jnp.zeros((T,) + return_shape(dt_cfg)),
+                    z=jnp.zeros((T, latent)))
+        has_bank = bank.count > 0
+        # Generalized DT: one reference trajectory per episode.
+        reference = jax.random.randint(k_reference, (), 0, jnp.maximum(bank.count, 1))
 
         def step(carry, inputs):
             state, bufs, achieved = carry
@@ -75,8 +91,15 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                 z_t = world_model.apply(params.world_model, ctx, method=world_model.encode)
             else:
                 z_t = jnp.zeros(latent)
-            # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
-            rtg = bufs["rtg"].at[t].set((params.target_return - achieved) / scale)
+            if histogram:
+                # The reference's future-reward histogram at t (few-shot), or, with no
+                # reference (aligned zero-shot), the histogram of the rewards so far.
+                r_t = jnp.where(has_bank, bank.rtg[reference, t],
+                                past_reward_histogram(bufs["rew"], t, params.reward_edges))
+            else:
+                # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
+                r_t = (params.target_return - achieved) / scale
+            rtg = bufs["rtg"].at[t].set(r_t)
             z = bufs["z"].at[t].set(z_t)
             w = window_indices(t, K)
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
@@ -84,13 +107,24 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                            actions=gather_window(bufs["act"] / high, w),
                            timesteps=(w.index * w.mask).astype(jnp.int32), mask=w.mask,
                            z=gather_window(z, w))
-            prompt = None
+            prompt, prompt_on = None, has_bank.astype(jnp.float32)
             if dt_cfg.use_prompt:
-                # Alg. 4 line 7 / Alg. 3: a stored episode, then its complementary window.
+                # Alg. 4 line 7 / Alg. 3: a stored trajectory, then its window by the rule.
                 d = jax.random.randint(k_demo, (), 0, jnp.maximum(bank.count, 1))
                 start = select_prompt_start(bank.window_sums[d], k_start,
                                             dt_cfg.prompt_selection)
                 prompt = prompt_segment(bank.rtg[d], bank.obs[d], bank.actions[d], start, k)
+                if demo_prompts:
+                    # Prompt-DT, aligned zero-shot (no demonstrations): its own last k steps.
+                    own = window_indices(t - 1, k)
+                    own_prompt = Segment(rtg=gather_window(rtg, own),
+                                         obs=gather_window(norm_obs, own),
+                                         actions=gather_window(bufs["act"] / high, own),
+                                         timesteps=(own.index * own.mask).astype(jnp.int32),
+                                         mask=own.mask)
+                    prompt = jax.tree.map(lambda b, o: jnp.where(has_bank, b, o), prompt,
+                                          own_prompt)
+                    prompt_on = jnp.ones(())
             action = transformer.apply(params.transformer, main, prompt, prompt_on)[-1] * high
             next_state = env.step(state, action)
             bufs = dict(obs=obs.at[t + 1].set(next_state.obs), act=bufs["act"].at[t].set(action),
@@ -102,9 +136,16 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"])
 
     def empty_bank(n: int) -> DemoBank:
-        return DemoBank(jnp.zeros((n, T)), jnp.zeros((n, T, env.obs_dim)),
-                        jnp.zeros((n, T, env.act_dim)), jnp.zeros((n, T - k + 1)),
-                        jnp.zeros((), jnp.int32))
+        return DemoBank(jnp.zeros((n, T) + return_shape(dt_cfg)),
+                        jnp.zeros((n, T, env.obs_dim)), jnp.zeros((n, T, env.act_dim)),
+                        jnp.zeros((n, T - k + 1)), jnp.zeros((), jnp.int32))
+
+    def demo_bank(params: PolicyParams, observations, actions, rewards) -> DemoBank:
+        """A full bank of given trajectories ([N, T, ...]): the test task's expert demos."""
+        n = rewards.shape[0]
+        return DemoBank(jax.vmap(lambda r: returns_of(params, r))(rewards),
+                        (observations - params.obs_mean) / params.obs_std, actions / high,
+                        jnp.zeros((n, T - k + 1)), jnp.asarray(n, jnp.int32))
 
     def add_to_bank(params: PolicyParams, bank: DemoBank, ep: Episode) -> DemoBank:
         if dt_cfg.use_prompt and dt_cfg.prompt_selection != "random":
@@ -114,26 +155,37 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         else:
             sums = jnp.zeros(T - k + 1)
         i = bank.count
-        return DemoBank(bank.rtg.at[i].set(return_to_go(ep.rewards) / scale),
+        return DemoBank(bank.rtg.at[i].set(returns_of(params, ep.rewards)),
                         bank.obs.at[i].set((ep.observations - params.obs_mean) / params.obs_std),
                         bank.actions.at[i].set(ep.actions / high),
                         bank.window_sums.at[i].set(sums), i + 1)
 
-    def zero_shot(params: PolicyParams, tasks, key) -> jax.Array:
-        """Alg. 5: no prompt; returns [n_tasks, zero_shot_episodes]."""
+    def independent_episodes(params, tasks, key, n, banks) -> jax.Array:
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-        n = eval_cfg.zero_shot_episodes
         keys = jax.random.split(key, (n_tasks, n))
-        bank = empty_bank(1)
-        per_task = lambda task, ks: jax.vmap(
+        per_task = lambda task, ks, bank: jax.vmap(
             lambda kk: run_episode(params, task, kk, bank).rewards.sum())(ks)
-        return jax.vmap(per_task)(tasks, keys)
+        return jax.vmap(per_task)(tasks, keys, banks)
 
-    def few_shot(params: PolicyParams, tasks, key) -> jax.Array:
-        """Alg. 4: episodes in sequence, each finished one joins D_demo; returns
-        [n_tasks, few_shot_episodes] (episode 0 runs with an empty D_demo, i.e. no prompt)."""
+    def zero_shot(params: PolicyParams, tasks, key, demos=None) -> jax.Array:
+        """Alg. 5: nothing from the test task beforehand (demos are ignored); returns
+        [n_tasks, zero_shot_episodes]."""
+        del demos
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+        banks = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_tasks,) + x.shape), empty_bank(1))
+        return independent_episodes(params, tasks, key, eval_cfg.zero_shot_episodes, banks)
+
+    def few_shot(params: PolicyParams, tasks, key, demos=None) -> jax.Array:
+        """Alg. 4: episodes in sequence, each finished one joins D_demo; returns
+        [n_tasks, few_shot_episodes] (episode 0 runs with an empty D_demo, i.e. no prompt).
+        With `demos` (Prompt-DT, Generalized DT: each task's expert trajectories as
+        observations/actions/rewards [n_tasks, N, T, ...]) the episodes are independent and
+        every one is prompted from (or references) the demonstrations."""
         n = eval_cfg.few_shot_episodes
+        if demos is not None:
+            banks = jax.vmap(lambda o, a, r: demo_bank(params, o, a, r))(*demos)
+            return independent_episodes(params, tasks, key, n, banks)
+        n_tasks = jax.tree.leaves(tasks)[0].shape[0]
 
         def per_task(task, key):
             def episode(bank, kk):
@@ -144,7 +196,12 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
 
         return jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks))
 
-    return Evaluator(zero_shot, few_shot, run_episode, empty_bank)
+    return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank)
+
+
+def needs_expert_demos(dt_cfg: MetaDTConfig) -> bool:
+    """Prompt-DT and Generalized DT few-shot read each test task's expert trajectories."""
+    return dt_cfg.prompt_source == "expert_demos" or dt_cfg.return_token == "histogram"
 
 
 def few_shot_score(returns: jax.Array) -> jax.Array:

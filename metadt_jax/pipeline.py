@@ -19,10 +19,12 @@ from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import collect_datasets
 from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
-from metadt_jax.data.sampling import state_normalizer, target_return
+from metadt_jax.data.sampling import reward_bin_edges, state_normalizer, target_return
 from metadt_jax.errors import ConfigError, NonFiniteError
-from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
+from metadt_jax.evaluate import (PolicyParams, few_shot_score, make_evaluator,
+                                 needs_expert_demos)
 from metadt_jax.io import write_json
+from metadt_jax.parallel import SINGLE_DEVICE, DataParallel, data_parallel
 from metadt_jax.resumable import LoopOptions, run_resumable
 from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
 from metadt_jax.train.world_model import make_world_model_train
@@ -83,13 +85,16 @@ def _select(better, new, old):
 
 
 def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
-                       seeds: List[int], opts: LoopOptions = LoopOptions()):
-    """Alg. 1 for every seed at once; keeps each seed's best validation parameters.
-    Returns (best params [S, ...], best validation loss [S])."""
+                       seeds: List[int], opts: LoopOptions = LoopOptions(),
+                       dp: DataParallel = SINGLE_DEVICE):
+    """Alg. 1 for every seed at once (each batch split over `dp`'s devices); keeps each
+    seed's best validation parameters. Returns (best params [S, ...], best validation loss
+    [S])."""
     wcfg = cfg.world_model
-    trainer = make_world_model_train(wcfg, env.obs_dim)
-    state = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(seed_keys(seeds, _WM_KEY),
-                                                               train_data)
+    trainer = make_world_model_train(wcfg, env.obs_dim, dp.constrain)
+    train_data = dp.replicate(train_data)
+    state = dp.replicate(jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(
+        seed_keys(seeds, _WM_KEY), train_data))
     run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2,
                   donate_argnums=0)
     valid = jax.jit(jax.vmap(trainer.valid_loss, in_axes=(0, None, None)))
@@ -114,17 +119,19 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
 
 def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int],
                        opts: LoopOptions = LoopOptions(), data_per_seed: bool = True,
-                       evaluate_test: Optional[Callable] = None):
+                       evaluate_test: Optional[Callable] = None,
+                       dp: DataParallel = SINGLE_DEVICE):
     """Alg. 2 for every seed at once. dt_data has a leading seed axis if `data_per_seed`
     (z from each seed's world model), else one copy serves every seed. With `evaluate_test`
     (params [S, ...] -> zero- and few-shot test returns [2, S]) and eval.eval_every > 0, both
     are also measured every eval_every steps (the paper's curves). Returns (params [S, ...],
     mean loss of every log interval [n_logs, S], test returns along training
-    [n_evals, 2, S])."""
+    [n_evals, 2, S]). Each batch is split over `dp`'s devices."""
     mcfg, every = cfg.meta_dt, cfg.eval.eval_every
     _, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
-                                      cfg.world_model.latent_dim, env.episode_len)
-    state = jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY))
+                                      cfg.world_model.latent_dim, env.episode_len, dp.constrain)
+    dt_data = dp.replicate(dt_data)
+    state = dp.replicate(jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY)))
     run = jax.jit(jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None)),
                   static_argnums=2, donate_argnums=0)
     losses = jnp.full((mcfg.steps // mcfg.log_every, len(seeds)), jnp.nan)
@@ -153,11 +160,14 @@ def needs_world_model(cfg: RunConfig) -> bool:
 
 
 def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True,
-        checkpoint_every_s: float = 30.0) -> dict:
+        checkpoint_every_s: float = 30.0, devices: int = 1) -> dict:
     """Runs every stage of `cfg` that has no saved output yet and writes out_dir/results.json.
     Long stages save their state every `checkpoint_every_s` seconds; rerunning after a kill
-    continues from there."""
+    continues from there. World-model and Meta-DT batches are split over `devices` devices
+    (0 = all; data parallel, metadt_jax.parallel)."""
     check_output_dir(out_dir)
+    dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
+                                 ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
     env = envs.make(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
     seconds: Dict[str, float] = {}
@@ -173,6 +183,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     # Statistics for the policy come from training tasks only.
     normalizer = state_normalizer(train_data["observations"])
     g_star = target_return(train_data["rewards"], cfg.eval.target_return)
+    reward_edges = reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins)
 
     data_hash = dataset.metadata["generator"]["hash"]
     model_dir = os.path.join(cache, "models", f"{cfg.env}-{cfg.dataset}-{data_hash}")
@@ -188,7 +199,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             wm_params, _ = load_tree(wm_dir, wm_target, wm_hash)
         else:
             wm_params, best = train_world_models(cfg, env, train_data, seeds, LoopOptions(
-                wm_dir + ".partial", wm_hash, checkpoint_every_s, progress, log_dir))
+                wm_dir + ".partial", wm_hash, checkpoint_every_s, progress, log_dir), dp)
             save_tree(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
                                           "seeds": seeds})
             remove(wm_dir + ".partial")
@@ -198,7 +209,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
 
     prepare = lambda p, data: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
                                                     data, normalizer, env.action_high,
-                                                    env.rtg_scale)
+                                                    env.rtg_scale, reward_edges)
     dt_model, dt_init, _ = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
                                               cfg.world_model.latent_dim, env.episode_len)
     dt_target = jax.eval_shape(jax.vmap(lambda k: dt_init(k).params), seed_keys(seeds, _DT_KEY))
@@ -211,20 +222,31 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
                                                                           train_eval_ids])))
     eval_keys = seed_keys(seeds, _EVAL_KEY)
-    run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0)))
+    run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0, None)))
                 for m in MODES}
+    # Prompt-DT / Generalized DT few-shot: the evaluated tasks' top expert trajectories
+    # (their protocol; no other algorithm reads test-task data).
+    demos = None
+    if needs_expert_demos(cfg.meta_dt):
+        expert = load_dataset(dataset_path(cache, cfg, "expert"), env=env, dataset_type="expert")
+        ids = np.concatenate([test_ids, train_eval_ids])
+        top = np.argsort(-expert.episode_returns()[ids], 1)[:, :cfg.meta_dt.demo_trajectories]
+        demos = tuple(jnp.asarray(getattr(expert, name)[ids[:, None], top])   # [task, N, T, ..]
+                      for name in ("observations", "actions", "rewards"))
 
     def policy_of(dt_params) -> PolicyParams:
         return PolicyParams(dt_params, wm_params,
                             jnp.broadcast_to(normalizer.mean, (n_seeds,) + normalizer.mean.shape),
                             jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
-                            jnp.full(n_seeds, g_star))
+                            jnp.full(n_seeds, g_star),
+                            jnp.broadcast_to(reward_edges, (n_seeds,) + reward_edges.shape))
 
     def evaluate_test(dt_params) -> np.ndarray:
         """Mean test return per mode and seed [2, S] (the training curve's points)."""
-        test_tasks = jax.tree.map(lambda x: x[:len(test_ids)], eval_tasks)
-        return np.stack([np.asarray(SCORES[m](run_eval[m](policy_of(dt_params), test_tasks,
-                                                          eval_keys))).mean(-1) for m in MODES])
+        test_only = lambda tree: jax.tree.map(lambda x: x[:len(test_ids)], tree)
+        return np.stack([np.asarray(SCORES[m](run_eval[m](
+            policy_of(dt_params), test_only(eval_tasks), eval_keys,
+            None if demos is None else test_only(demos)))).mean(-1) for m in MODES])
 
     t0 = time.perf_counter()
     dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
@@ -240,7 +262,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         dt_params, losses, curve = train_transformers(
             cfg, env, dt_data, seeds, LoopOptions(dt_dir + ".partial", dt_hash,
                                                   checkpoint_every_s, progress, log_dir),
-            data_per_seed=wm_params is not None, evaluate_test=evaluate_test)
+            data_per_seed=wm_params is not None, evaluate_test=evaluate_test, dp=dp)
         losses, curve = losses.tolist(), curve.tolist()
         save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
                                       "loss_curve": losses, "test_return_curve": curve})
@@ -248,7 +270,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     seconds["meta_dt"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params), eval_tasks, eval_keys))
+    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params), eval_tasks, eval_keys, demos))
     test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
     train_returns = returns[:, len(test_ids):]
     seconds["evaluation"] = time.perf_counter() - t0
@@ -279,6 +301,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             "per_seed": [point[MODES.index(cfg.mode)] for point in curve]},
         "stage_seconds": seconds,
         "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
+        "devices": dp.n_devices,
         "host": platform.node(),
     }
     # Outputs are written last and atomically: a failed run leaves no partial results.

@@ -23,7 +23,8 @@ def setup():
     dt = make_transformer(DT, env.act_dim, env.episode_len)
     main, prompt = dummy_inputs(DT, env.obs_dim, env.act_dim, WM.latent_dim)
     dt_params = dt.init(jax.random.key(1), main, prompt)
-    params = PolicyParams(dt_params, wm_params, jnp.zeros(2), jnp.ones(2), jnp.asarray(-5.0))
+    params = PolicyParams(dt_params, wm_params, jnp.zeros(2), jnp.ones(2), jnp.asarray(-5.0),
+                          jnp.linspace(-2.0, 0.0, DT.histogram_bins + 1))
     return env, wm, dt, params, make_evaluator(env, WM, DT, EV, dt, wm)
 
 

@@ -114,3 +114,12 @@ def test_tasks_differ_as_they_should(rollout):
         # Reward-parameterised: identical physics, different rewards.
         assert spread < 1e-5
         assert np.abs(rec["reward"] - rec["reward"][:1]).max() > 1e-3
+
+
+def test_ant_dir_ood_split():
+    """Paper App. G: train directions in [0, 1.5π], test directions in [1.5π, 2π)."""
+    split = envs.make("ant_dir_ood").task_split()
+    angles = np.asarray(split.tasks["angle"])
+    assert angles[split.train_ids].max() <= 1.5 * np.pi
+    assert angles[split.test_ids].min() >= 1.5 * np.pi and angles[split.test_ids].max() < 2 * np.pi
+    assert len(split.train_ids) == 45 and len(split.test_ids) == 5

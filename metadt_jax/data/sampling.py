@@ -15,6 +15,34 @@ def return_to_go(rewards: jax.Array) -> jax.Array:
     return jnp.flip(jnp.cumsum(jnp.flip(rewards, -1), -1), -1)
 
 
+def reward_bin_edges(train_rewards: np.ndarray, n_bins: int) -> jax.Array:
+    """n_bins equal-width bins over the TRAINING-task reward range: edges [n_bins + 1]."""
+    low, high = float(np.min(train_rewards)), float(np.max(train_rewards))
+    return jnp.linspace(low, high + 1e-6 * max(1.0, abs(high)), n_bins + 1)
+
+
+def reward_one_hot(rewards: jax.Array, edges: jax.Array) -> jax.Array:
+    """[..., T] -> [..., T, n_bins]; rewards outside the edges fall in the end bins."""
+    n_bins = edges.shape[0] - 1
+    ids = jnp.clip(jnp.searchsorted(edges, rewards, side="right") - 1, 0, n_bins - 1)
+    return jax.nn.one_hot(ids, n_bins)
+
+
+def future_reward_histograms(rewards: jax.Array, edges: jax.Array) -> jax.Array:
+    """Generalized DT's (Categorical DT) hindsight statistic: at step t the normalised
+    histogram of r_t .. r_{T-1}. [..., T] -> [..., T, n_bins], each row sums to 1."""
+    counts = jnp.flip(jnp.cumsum(jnp.flip(reward_one_hot(rewards, edges), -2), -2), -2)
+    return counts / counts.sum(-1, keepdims=True)
+
+
+def past_reward_histogram(rewards: jax.Array, t, edges: jax.Array) -> jax.Array:
+    """The aligned zero-shot stand-in: the normalised histogram of the rewards r_0 .. r_{t-1}
+    received so far in this episode ([T] buffer, zeros at t = 0) -> [n_bins]."""
+    seen = (jnp.arange(rewards.shape[0]) < t).astype(jnp.float32)[:, None]
+    counts = (reward_one_hot(rewards, edges) * seen).sum(0)
+    return counts / jnp.maximum(counts.sum(), 1.0)
+
+
 class Context(NamedTuple):
     """The h transitions before step t, oldest first (paper Eq. 2: mu_t ends with s_t, which is
     the next state of the last transition). Steps before the episode start are zeros."""

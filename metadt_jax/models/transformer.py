@@ -9,7 +9,7 @@ same as removing it). Actions are read from the state tokens of the main part.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import flax.linen as nn
 import jax
@@ -22,12 +22,17 @@ _MASKED = -1e9   # finite, so a query row with every key masked (padding) gives 
 
 class Segment(NamedTuple):
     """A sequence segment of L steps (L = K for the main part, k for the prompt)."""
-    rtg: jax.Array        # [L]  scaled return-to-go
+    rtg: jax.Array        # [L] scaled return-to-go, or [L, bins] reward histograms
     obs: jax.Array        # [L, obs_dim] normalised states
     actions: jax.Array    # [L, act_dim] actions / action_high
     timesteps: jax.Array  # [L] int
     mask: jax.Array       # [L] 1 = real step
     z: Optional[jax.Array] = None   # [L, latent_dim] (main part with context)
+
+
+def _per_step(returns: jax.Array) -> jax.Array:
+    """The return slot as [L, features]: a scalar return-to-go or a histogram per step."""
+    return returns[:, None] if returns.ndim == 1 else returns
 
 
 def interleave(*streams: jax.Array) -> jax.Array:
@@ -43,22 +48,29 @@ def attention_mask(key_mask: jax.Array) -> jax.Array:
     return causal & (key_mask[None, :] > 0)
 
 
+def compute_dtype(cfg: MetaDTConfig):
+    """Matmul dtype (parameters stay float32): bfloat16 is mixed precision."""
+    return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else jnp.float32
+
+
 class SelfAttention(nn.Module):
     d_model: int
     n_heads: int
     dropout: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, mask, deterministic):
         n, d = x.shape
         hd = d // self.n_heads
-        qkv = nn.Dense(3 * d, name="qkv")(x).reshape(n, 3, self.n_heads, hd)
+        qkv = nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x).reshape(n, 3, self.n_heads, hd)
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]                    # [n, heads, hd]
-        logits = jnp.einsum("qhd,khd->hqk", q, k) / jnp.sqrt(hd)
-        logits = jnp.where(mask[None], logits, _MASKED)
+        logits = jnp.einsum("qhd,khd->hqk", q, k).astype(jnp.float32) / jnp.sqrt(hd)
+        logits = jnp.where(mask[None], logits, _MASKED)              # softmax in float32
         weights = nn.Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)
-        out = jnp.einsum("hqk,khd->qhd", weights, v).reshape(n, d)
-        return nn.Dropout(self.dropout)(nn.Dense(d, name="proj")(out), deterministic)
+        out = jnp.einsum("hqk,khd->qhd", weights.astype(self.dtype), v).reshape(n, d)
+        return nn.Dropout(self.dropout)(nn.Dense(d, dtype=self.dtype, name="proj")(out),
+                                        deterministic)
 
 
 class Block(nn.Module):
@@ -67,10 +79,14 @@ class Block(nn.Module):
     @nn.compact
     def __call__(self, x, mask, deterministic):
         c = self.cfg
-        x = x + SelfAttention(c.d_model, c.n_heads, c.dropout, name="attn")(
+        dtype = compute_dtype(c)
+        x = x + SelfAttention(c.d_model, c.n_heads, c.dropout, dtype, name="attn")(
             nn.LayerNorm(name="ln_attn")(x), mask, deterministic)
-        h = nn.relu(nn.Dense(c.mlp_dim, name="mlp_in")(nn.LayerNorm(name="ln_mlp")(x)))
-        return x + nn.Dropout(c.dropout)(nn.Dense(c.d_model, name="mlp_out")(h), deterministic)
+        h = nn.relu(nn.Dense(c.mlp_dim, dtype=dtype, name="mlp_in")(
+            nn.LayerNorm(name="ln_mlp")(x)))
+        # The residual stream stays float32.
+        return x + nn.Dropout(c.dropout)(nn.Dense(c.d_model, dtype=dtype, name="mlp_out")(h),
+                                         deterministic).astype(jnp.float32)
 
 
 class MetaDecisionTransformer(nn.Module):
@@ -91,7 +107,7 @@ class MetaDecisionTransformer(nn.Module):
         c = self.cfg
         d = c.d_model
         time = nn.Embed(self.max_timestep, d, name="embed_timestep")(main.timesteps)
-        rtg = nn.Dense(d, name="embed_rtg")(main.rtg[:, None]) + time
+        rtg = nn.Dense(d, name="embed_rtg")(_per_step(main.rtg)) + time
         act = nn.Dense(d, name="embed_action")(main.actions) + time
         if c.use_context and c.z_layout == "fused":
             state_in = jnp.concatenate([nn.Dense(16, name="embed_obs_small")(main.obs), main.z],
@@ -112,7 +128,8 @@ class MetaDecisionTransformer(nn.Module):
                                  "(masked with prompt_on=0 when there is none)")
             ptime = nn.Embed(self.max_timestep, d, name="prompt_embed_timestep")(
                 prompt.timesteps)
-            ptokens = interleave(nn.Dense(d, name="prompt_embed_rtg")(prompt.rtg[:, None]) + ptime,
+            ptokens = interleave(nn.Dense(d, name="prompt_embed_rtg")(_per_step(prompt.rtg)) +
+                                 ptime,
                                  nn.Dense(d, name="prompt_embed_obs")(prompt.obs) + ptime,
                                  nn.Dense(d, name="prompt_embed_action")(prompt.actions) + ptime)
             n_prompt_tokens = ptokens.shape[0]

@@ -8,15 +8,16 @@ demo set of each task and the world-model window errors of its trajectories).
 """
 from __future__ import annotations
 
-from typing import Dict, NamedTuple
+from typing import Callable, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
 from metadt_jax.config import MetaDTConfig, WorldModelConfig
-from metadt_jax.data.sampling import (Normalizer, all_contexts, gather_window, return_to_go,
-                                      top_return_episodes, window_indices)
+from metadt_jax.data.sampling import (Normalizer, all_contexts, future_reward_histograms,
+                                      gather_window, return_to_go, top_return_episodes,
+                                      window_indices)
 from metadt_jax.models.transformer import MetaDecisionTransformer, Segment
 from metadt_jax.prompt import prompt_window_sums, select_prompt_start
 
@@ -24,7 +25,8 @@ from metadt_jax.prompt import prompt_window_sums, select_prompt_start
 class DTData(NamedTuple):
     obs: jax.Array          # [task, episode, T, obs_dim] normalised
     actions: jax.Array      # [task, episode, T, act_dim] in [-1, 1]
-    rtg: jax.Array          # [task, episode, T] return-to-go / rtg_scale
+    rtg: jax.Array          # [task, episode, T] return-to-go / rtg_scale, or with
+                            # return_token="histogram" [task, episode, T, bins]
     z: jax.Array            # [task, episode, T, latent] (zeros without context)
     demo_ids: jax.Array     # [task, n_demo] top-return episodes (D_demo, Alg. 2 line 1-2)
     demo_sums: jax.Array    # [task, n_demo, T - k + 1] world-model error of each prompt window
@@ -50,9 +52,11 @@ def encode_episodes(wm, wm_params, wm_cfg: WorldModelConfig, obs, actions, rewar
 
 def prepare_training_data(cfg: MetaDTConfig, wm_cfg: WorldModelConfig, wm, wm_params,
                           data: Dict[str, jax.Array], normalizer: Normalizer,
-                          action_high: float, rtg_scale: float) -> DTData:
+                          action_high: float, rtg_scale: float,
+                          reward_edges: jax.Array) -> DTData:
     """data: training-task arrays [task, episode, T, ...] (pass them as jit arguments, not
-    closure constants). One seed's world model."""
+    closure constants). One seed's world model. reward_edges [bins + 1]: the histogram bins
+    (used with return_token="histogram")."""
     obs = jnp.asarray(data["observations"])
     act = jnp.asarray(data["actions"])
     rew = jnp.asarray(data["rewards"])
@@ -70,8 +74,9 @@ def prepare_training_data(cfg: MetaDTConfig, wm_cfg: WorldModelConfig, wm, wm_pa
             wm, wm_params, wm_cfg, cfg, o, a, r, n)))(take(obs), take(act), take(rew), take(nxt))
     else:
         sums = jnp.zeros((n_tasks, n_demo, horizon - cfg.prompt_len + 1))
-    return DTData(normalizer(obs), act / action_high, return_to_go(rew) / rtg_scale, z,
-                  demo_ids, sums)
+    returns = future_reward_histograms(rew, reward_edges) if cfg.return_token == "histogram" \
+        else return_to_go(rew) / rtg_scale
+    return DTData(normalizer(obs), act / action_high, returns, z, demo_ids, sums)
 
 
 def main_segment(data: DTData, task, episode, t, K: int) -> tuple:
@@ -102,11 +107,17 @@ def make_transformer(cfg: MetaDTConfig, act_dim: int, max_timestep: int):
     return MetaDecisionTransformer(cfg, act_dim, max_timestep)
 
 
+def return_shape(cfg: MetaDTConfig) -> tuple:
+    """Per-step shape of the return slot: () for return-to-go, (bins,) for histograms."""
+    return (cfg.histogram_bins,) if cfg.return_token == "histogram" else ()
+
+
 def dummy_inputs(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim: int):
     K, k = cfg.seq_len, cfg.prompt_len
-    main = Segment(jnp.zeros(K), jnp.zeros((K, obs_dim)), jnp.zeros((K, act_dim)),
+    r = return_shape(cfg)
+    main = Segment(jnp.zeros((K,) + r), jnp.zeros((K, obs_dim)), jnp.zeros((K, act_dim)),
                    jnp.zeros(K, jnp.int32), jnp.ones(K), jnp.zeros((K, latent_dim)))
-    prompt = Segment(jnp.zeros(k), jnp.zeros((k, obs_dim)), jnp.zeros((k, act_dim)),
+    prompt = Segment(jnp.zeros((k,) + r), jnp.zeros((k, obs_dim)), jnp.zeros((k, act_dim)),
                      jnp.zeros(k, jnp.int32), jnp.ones(k))
     return main, prompt
 
@@ -119,14 +130,16 @@ def make_optimizer(cfg: MetaDTConfig):
 
 
 def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim: int,
-                       horizon: int):
+                       horizon: int, split_batch: Callable = lambda batch: batch):
+    """`split_batch` places the sampled batch (leading axis) across devices
+    (metadt_jax.parallel); the default keeps it where it is."""
     model = make_transformer(cfg, act_dim, horizon)
     tx = make_optimizer(cfg)
     K, k = cfg.seq_len, cfg.prompt_len
 
     def sample_one(data: DTData, key, use_prompt_now):
         k_task, k_ep, k_t, k_demo, k_start, k_drop = jax.random.split(key, 6)
-        n_tasks, n_episodes, T = data.rtg.shape
+        n_tasks, n_episodes, T = data.rtg.shape[:3]
         task = jax.random.randint(k_task, (), 0, n_tasks)
         episode = jax.random.randint(k_ep, (), 0, n_episodes)
         t = jax.random.randint(k_t, (), 0, T)
@@ -143,12 +156,13 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
     def loss_fn(params, data: DTData, key, step):
         k_batch, k_dropout = jax.random.split(key)
         use_prompt_now = step >= cfg.no_prompt_steps
-        main, prompt, prompt_on = jax.vmap(lambda kk: sample_one(data, kk, use_prompt_now))(
-            jax.random.split(k_batch, cfg.batch_size))
+        main, prompt, prompt_on = split_batch(jax.vmap(
+            lambda kk: sample_one(data, kk, use_prompt_now))(
+            jax.random.split(k_batch, cfg.batch_size)))
         apply = lambda m, p, on, kd: model.apply(params, m, p if cfg.use_prompt else None, on,
                                                  deterministic=False, rngs={"dropout": kd})
         pred = jax.vmap(apply)(main, prompt, prompt_on,
-                               jax.random.split(k_dropout, cfg.batch_size))
+                               split_batch(jax.random.split(k_dropout, cfg.batch_size)))
         return masked_action_mse(pred, main.actions, main.mask)
 
     def init(key) -> DTTrainState:

@@ -41,11 +41,13 @@ def _transition_batch(data: Dict[str, jax.Array], task, episode, t, h: int):
     return ctx, obs[t], act[t], rew[t], nxt[t]
 
 
-def make_world_model_train(cfg: WorldModelConfig, obs_dim: int):
+def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
+                           split_batch: Callable = lambda batch: batch):
     """Pure functions of one seed over training-task data (a dict of observations, actions,
     rewards, next_observations arrays [task, episode, time, ...], passed as an argument so it
     is never baked into the compiled program). The last valid_fraction of each task's episodes
-    is held out for model selection."""
+    is held out for model selection. `split_batch` places the sampled batch across devices
+    (metadt_jax.parallel)."""
     model = make_world_model(cfg, obs_dim)
     tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.lr))
 
@@ -80,9 +82,10 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int):
         def train_step(state: WMTrainState, _):
             key, k_task, k_ep, k_t = jax.random.split(state.key, 4)
             b = cfg.batch_size
-            batch = sample_transitions(data, jax.random.randint(k_task, (b,), 0, n_tasks),
-                                       jax.random.randint(k_ep, (b,), 0, n_fit),
-                                       jax.random.randint(k_t, (b,), 0, horizon))
+            ids = (jax.random.randint(k_task, (b,), 0, n_tasks),
+                   jax.random.randint(k_ep, (b,), 0, n_fit),
+                   jax.random.randint(k_t, (b,), 0, horizon))
+            batch = split_batch(sample_transitions(data, *ids))
             loss, grads = jax.value_and_grad(loss_fn)(state.params, batch)
             updates, opt_state = tx.update(grads, state.opt_state, state.params)
             return WMTrainState(optax.apply_updates(state.params, updates), opt_state, key,

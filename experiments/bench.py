@@ -1,0 +1,296 @@
+"""python -m experiments.bench: speed and memory figures, as JSON lines and a summary table.
+
+    python -m experiments.bench [--what envs,train,eval] [--envs cheetah_vel,...]
+                                [--batches 1024,8192] [--seeds 5] [--steps 500]
+                                [--pipeline ENV] [--out FILE.jsonl]
+
+- envs: env steps/s of the project's vmapped rollout beside raw `mjx.step` at the same batch
+  (experiments.bench_envs).
+- train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
+  128, K = 20, k = 5, state 20, action 6), all seeds in one program, beside a PyTorch eager
+  model of the same shapes timed in the same process (skipped, with a note, without torch).
+- eval: seconds for 5 test tasks x 5 episodes x `--seeds` seeds after compile, and the
+  compile time, for zero-shot and few-shot.
+- --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds (every stage's
+  wall-clock from its results.json).
+Every row carries the device and, on accelerators, the peak device memory so far.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"
+
+
+def _peak_memory_mb():
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2 ** 20
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def _paper_dt_config():
+    from metadt_jax.config import resolve
+    return resolve("cheetah_vel", "paper")
+
+
+def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
+    from metadt_jax.train.meta_dt import DTData
+    r = np.random.default_rng(0)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return DTData(f32(r.normal(size=(n_tasks, n_episodes, T, OBS))),
+                  f32(r.uniform(-1, 1, (n_tasks, n_episodes, T, ACT))),
+                  f32(r.normal(size=(n_tasks, n_episodes, T))),
+                  f32(r.normal(size=(n_tasks, n_episodes, T, LATENT))),
+                  jnp.tile(jnp.arange(5), (n_tasks, 1)),
+                  f32(r.uniform(size=(n_tasks, 5, T - cfg.meta_dt.prompt_len + 1))))
+
+
+def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
+    import dataclasses
+    from metadt_jax.train.meta_dt import make_meta_dt_train
+    from metadt_jax.train.world_model import make_world_model_train
+    cfg = _paper_dt_config()
+    data = _synthetic_dt_data(cfg)
+    keys = jax.random.split(jax.random.key(0), n_seeds)
+    rows = []
+    for dtype in dtypes:
+        m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
+        _, init, run = make_meta_dt_train(m, OBS, ACT, LATENT, T)
+        state = jax.jit(jax.vmap(init))(keys)
+        run = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=2,
+                      donate_argnums=0)
+        (state, _), compile_s = _timed(run, state, data, steps)
+        (state, _), seconds = _timed(run, state, data, steps)
+        rows.append({"bench": "train", "model": "meta_dt", "impl": f"jax {dtype}",
+                     "seeds": n_seeds, "batch": m.batch_size, "steps_per_s": steps / seconds,
+                     "seed_steps_per_s": n_seeds * steps / seconds, "first_call_s": compile_s})
+    wm = make_world_model_train(cfg.world_model, OBS)
+    wm_data = {"observations": data.obs, "actions": data.actions, "rewards": data.rtg,
+               "next_observations": data.obs}
+    wm_state = jax.jit(jax.vmap(wm.init, in_axes=(0, None)))(keys, wm_data)
+    wm_run = jax.jit(jax.vmap(wm.run, in_axes=(0, None, None)), static_argnums=2,
+                     donate_argnums=0)
+    (wm_state, _), compile_s = _timed(wm_run, wm_state, wm_data, steps)
+    (wm_state, _), seconds = _timed(wm_run, wm_state, wm_data, steps)
+    rows.append({"bench": "train", "model": "world_model", "impl": "jax", "seeds": n_seeds,
+                 "batch": cfg.world_model.batch_size, "steps_per_s": steps / seconds,
+                 "seed_steps_per_s": n_seeds * steps / seconds, "first_call_s": compile_s})
+    rows.append(bench_torch_reference(cfg.meta_dt, steps))
+    return rows
+
+
+def bench_torch_reference(m, steps: int) -> dict:
+    """A PyTorch eager Meta-DT of the same shapes (prompt (3k) + (z, R, s, a) x K tokens,
+    pre-LN blocks, AdamW, clipping), batches sampled on the device: one seed."""
+    try:
+        import torch
+        import torch.nn as tnn
+    except ImportError:
+        return {"bench": "train", "model": "meta_dt", "impl": "torch_eager",
+                "skipped": "torch is not installed"}
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    d, K, k, B = m.d_model, m.seq_len, m.prompt_len, m.batch_size
+
+    class Block(tnn.Module):
+        def __init__(self):
+            super().__init__()
+            self.ln1, self.ln2 = tnn.LayerNorm(d), tnn.LayerNorm(d)
+            self.attn = tnn.MultiheadAttention(d, m.n_heads, dropout=m.dropout, batch_first=True)
+            self.mlp = tnn.Sequential(tnn.Linear(d, m.mlp_dim), tnn.ReLU(),
+                                      tnn.Linear(m.mlp_dim, d), tnn.Dropout(m.dropout))
+
+        def forward(self, x, mask):
+            h = self.ln1(x)
+            x = x + self.attn(h, h, h, attn_mask=mask, need_weights=False)[0]
+            return x + self.mlp(self.ln2(x))
+
+    class Model(tnn.Module):
+        def __init__(self):
+            super().__init__()
+            self.time, self.ptime = tnn.Embedding(T, d), tnn.Embedding(T, d)
+            self.emb = tnn.ModuleList([tnn.Linear(n, d) for n in (LATENT, 1, OBS, ACT)])
+            self.pemb = tnn.ModuleList([tnn.Linear(n, d) for n in (1, OBS, ACT)])
+            self.ln, self.lnf = tnn.LayerNorm(d), tnn.LayerNorm(d)
+            self.blocks = tnn.ModuleList([Block() for _ in range(m.n_layers)])
+            self.head = tnn.Linear(d, ACT)
+            self.drop = tnn.Dropout(m.dropout)
+
+        def forward(self, z, r, s, a, ts, pr, ps, pa, pts):
+            t = self.time(ts)
+            main = torch.stack([e(x) + t for e, x in zip(self.emb, (z, r, s, a))], 2)
+            pt = self.ptime(pts)
+            prompt = torch.stack([e(x) + pt for e, x in zip(self.pemb, (pr, ps, pa))], 2)
+            x = torch.cat([prompt.reshape(B, 3 * k, d), main.reshape(B, 4 * K, d)], 1)
+            n = x.shape[1]
+            mask = torch.triu(torch.ones(n, n, dtype=torch.bool, device=x.device), 1)
+            x = self.drop(self.ln(x))
+            for block in self.blocks:
+                x = block(x, mask)
+            x = self.lnf(x)[:, 3 * k:].reshape(B, K, 4, d)[:, :, 2]
+            return torch.tanh(self.head(x))
+
+    model = Model().to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=m.lr, weight_decay=m.weight_decay)
+    g = torch.Generator(device=dev).manual_seed(0)
+    data = {n: torch.randn((45 * 20, T, dim), device=dev, generator=g)
+            for n, dim in (("z", LATENT), ("r", 1), ("s", OBS), ("a", ACT))}
+
+    def step():
+        ep = torch.randint(0, 45 * 20, (B,), device=dev)
+        t0 = torch.randint(0, T - K, (B,), device=dev)
+        idx = t0[:, None] + torch.arange(K, device=dev)
+        pidx = torch.randint(0, T - k, (B,), device=dev)[:, None] + torch.arange(k, device=dev)
+        take = lambda x, i: x[ep[:, None], i]
+        pred = model(take(data["z"], idx), take(data["r"], idx), take(data["s"], idx),
+                     take(data["a"], idx), idx, take(data["r"], pidx), take(data["s"], pidx),
+                     take(data["a"], pidx), pidx)
+        loss = torch.mean((pred - take(data["a"], idx)) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), m.grad_clip)
+        opt.step()
+        return loss
+
+    sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
+    for _ in range(20):
+        step()
+    sync()
+    n = max(50, steps // 2)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    sync()
+    seconds = time.perf_counter() - t0
+    return {"bench": "train", "model": "meta_dt", "impl": "torch_eager", "seeds": 1,
+            "batch": B, "steps_per_s": n / seconds, "seed_steps_per_s": n / seconds,
+            "torch": torch.__version__}
+
+
+def bench_eval(n_seeds: int) -> list:
+    import envs
+    from metadt_jax.evaluate import PolicyParams, make_evaluator
+    from metadt_jax.train.meta_dt import dummy_inputs, make_transformer
+    from metadt_jax.train.world_model import make_world_model_train
+    cfg = _paper_dt_config()
+    env = envs.make("cheetah_vel")
+    dt = make_transformer(cfg.meta_dt, ACT, T)
+    wm = make_world_model_train(cfg.world_model, OBS)
+    data = _synthetic_dt_data(cfg, 2, 2)
+    wm_data = {"observations": data.obs, "actions": data.actions, "rewards": data.rtg,
+               "next_observations": data.obs}
+    keys = jax.random.split(jax.random.key(0), n_seeds)
+    main, prompt = dummy_inputs(cfg.meta_dt, OBS, ACT, LATENT)
+    params = PolicyParams(jax.vmap(lambda kk: dt.init(kk, main, prompt))(keys),
+                          jax.vmap(lambda kk: wm.init(kk, wm_data).params)(keys),
+                          jnp.zeros((n_seeds, OBS)), jnp.ones((n_seeds, OBS)),
+                          jnp.full(n_seeds, -50.0), jnp.zeros((n_seeds, 31)))
+    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt, wm.model)
+    tasks = jax.tree.map(jnp.asarray, env.task_split().select(env.task_split().test_ids))
+    rows = []
+    for mode in ("zero_shot", "few_shot"):
+        fn = jax.jit(jax.vmap(getattr(evaluator, mode), in_axes=(0, None, 0, None)))
+        _, first = _timed(fn, params, tasks, keys, None)
+        returns, seconds = _timed(fn, params, tasks, keys, None)
+        rows.append({"bench": "eval", "mode": mode, "seeds": n_seeds,
+                     "episodes": int(np.prod(returns.shape)), "seconds": seconds,
+                     "compile_and_first_s": first})
+    return rows
+
+
+def bench_pipeline(env: str, n_seeds: int) -> list:
+    from metadt_jax.config import resolve
+    from metadt_jax.pipeline import run
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for algo, mode in (("meta_dt", "zero_shot"), ("meta_dt", "few_shot")):
+            cfg = resolve(env, "paper", algo=algo, mode=mode, num_seeds=n_seeds)
+            t0 = time.perf_counter()
+            results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False)
+            rows.append({"bench": "pipeline", "env": env, "mode": mode, "seeds": n_seeds,
+                         "wall_s": time.perf_counter() - t0,
+                         "stage_seconds": results["stage_seconds"],
+                         "test_return": results["test_return_mean"],
+                         "test_return_se": results["test_return_se"]})
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--what", default="train,eval", help="any of envs, train, eval")
+    p.add_argument("--envs", default="cheetah_vel,cheetah_dir,ant_dir,hopper_param,walker_param")
+    p.add_argument("--batches", default="1024,8192")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--dtypes", default="float32,bfloat16",
+                   help="Meta-DT compute dtypes to time (train)")
+    p.add_argument("--pipeline", default=None, metavar="ENV")
+    p.add_argument("--out", default=None, help="also append the JSON lines to this file")
+    args = p.parse_args(argv)
+    what = set(args.what.split(",")) - {""}
+    unknown = what - {"envs", "train", "eval"}
+    if unknown or args.seeds < 1 or args.steps < 1:
+        print(f"error: --what takes envs, train, eval (got {sorted(unknown)}); --seeds and "
+              "--steps must be >= 1", file=sys.stderr)
+        return 2
+    rows = []
+
+    def emit(new_rows):
+        for row in new_rows:
+            row.update(device=_device(), peak_memory_mb=_peak_memory_mb())
+            line = json.dumps(row)
+            print(line, flush=True)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(line + "\n")
+            rows.append(row)
+
+    if "envs" in what:
+        from experiments.bench_envs import bench_env
+        for name in args.envs.split(","):
+            for batch in (int(b) for b in args.batches.split(",")):
+                emit([bench_env(name, batch, 50, 3)])
+    if "train" in what:
+        emit(bench_train(args.seeds, args.steps, tuple(args.dtypes.split(","))))
+    if "eval" in what:
+        emit(bench_eval(args.seeds))
+    if args.pipeline:
+        emit(bench_pipeline(args.pipeline, args.seeds))
+    print("\n| bench | what | figure | device |\n|---|---|---|---|")
+    for r in rows:
+        if r["bench"] == "train":
+            figure = r.get("skipped") or f"{r['steps_per_s']:,.0f} steps/s ({r['seeds']} seeds)"
+            print(f"| train | {r['model']} {r['impl']} | {figure} | {r['device']} |")
+        elif r["bench"] == "eval":
+            print(f"| eval | {r['mode']} {r['episodes']} episodes | {r['seconds']:.2f} s after "
+                  f"compile ({r['compile_and_first_s']:.1f} s first call) | {r['device']} |")
+        elif r["bench"] == "pipeline":
+            print(f"| pipeline | {r['env']} {r['mode']} | {r['wall_s']:.0f} s "
+                  f"{r['stage_seconds']} | {r['device']} |")
+        else:
+            print(f"| envs | {r['env']} batch {r['batch']} | {r['project_steps_per_s']:,.0f} vs "
+                  f"raw {r['raw_mjx_steps_per_s']:,.0f} steps/s | {r['device']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+"""SAC and world-model training interrupted mid-stage resume to the numbers of an
+uninterrupted run (the transformer stage: tests/test_cli.py, with a real SIGKILL)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from metadt_jax import progress
+from metadt_jax.collect.build_datasets import train_sac
+from metadt_jax.config import SACConfig, resolve
+from metadt_jax.pipeline import train_world_models
+from metadt_jax.resumable import LoopOptions
+
+
+def _interrupt_after(monkeypatch, n_updates):
+    """Progress.update raises after n_updates calls: the loop has saved n_updates chunks."""
+    calls = {"n": 0}
+    real = progress.Progress.update
+
+    def update(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > n_updates:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+    monkeypatch.setattr(progress.Progress, "update", update)
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_sac_resumes_to_the_same_checkpoints(tmp_path, monkeypatch):
+    env = envs.make("point_robot")
+    cfg = SACConfig(total_steps=400, warmup_steps=40, save_every=40, hidden=16, batch_size=16)
+    tasks = jax.tree.map(jnp.asarray, env.task_split().select([0, 1, 2]))
+    key = jax.random.key(0)
+    reference = train_sac(env, tasks, cfg, key, LoopOptions(progress=False))
+    opts = LoopOptions(str(tmp_path / "sac.partial"), "h", 0.0, progress=False)
+    with monkeypatch.context() as m:
+        _interrupt_after(m, 1)          # 10 checkpoints, chunk 1: killed after the first
+        with pytest.raises(KeyboardInterrupt):
+            train_sac(env, tasks, cfg, key, opts)
+    assert (tmp_path / "sac.partial").exists()
+    resumed = train_sac(env, tasks, cfg, key, opts)
+    _same(reference, resumed)
+
+
+def test_world_model_resumes_to_the_same_parameters(tmp_path, monkeypatch):
+    cfg = resolve("point_robot", "smoke", overrides={"world_model": {"steps": 300,
+                                                                     "valid_every": 50}})
+    env = envs.make("point_robot")
+    r = np.random.default_rng(0)
+    data = {"observations": r.normal(size=(4, 6, 20, 2)),
+            "actions": r.uniform(-.1, .1, (4, 6, 20, 2)), "rewards": -r.uniform(size=(4, 6, 20)),
+            "next_observations": r.normal(size=(4, 6, 20, 2))}
+    data = {k: jnp.asarray(v, jnp.float32) for k, v in data.items()}
+    reference = train_world_models(cfg, env, data, [0, 1], LoopOptions(progress=False))
+    opts = LoopOptions(str(tmp_path / "wm.partial"), "h", 0.0, progress=False)
+    with monkeypatch.context() as m:
+        _interrupt_after(m, 3)
+        with pytest.raises(KeyboardInterrupt):
+            train_world_models(cfg, env, data, [0, 1], opts)
+    resumed = train_world_models(cfg, env, data, [0, 1], opts)
+    _same(reference, resumed)
