@@ -9,6 +9,8 @@ for _name, _cls in (("cheetah_vel", "CheetahVel"), ("cheetah_dir", "CheetahDir")
                     ("hopper_param", "HopperParam"),
                     ("walker_param", "WalkerParam")):
     ENVS.register(_name, f"envs.mjx_locomotion:{_cls}")
+for _name, _cls in (("reach", "Reach"), ("sweep", "Sweep"), ("door_lock", "DoorLock")):
+    ENVS.register(_name, f"envs.metaworld_env:{_cls}")
 
 
 def make(name: str, **kwargs) -> Env:

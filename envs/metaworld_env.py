@@ -1,0 +1,237 @@
+"""Meta-World (v3) manipulation tasks behind the pure env API, stepped through a host callback
+(paper App. F; Reach, Sweep, Door-Lock).
+
+The simulators are CPU MuJoCo environments living in a pool of worker processes; JAX sees only
+what it needs: the observation, reward, step count and a slot id naming the simulator. One
+`jax.pure_callback` steps a whole batch (every vmapped task x episode at once, spread over the
+workers), because `vmap_method="broadcast_all"` hands the callback the full batch.
+
+Why pure_callback, not io_callback: an unordered io_callback under vmap becomes one host call
+per element, and an ordered one cannot be vmapped. pure_callback promises a pure function,
+which the compiler may re-run or drop; the host side is therefore made idempotent: a step is
+keyed by (slot, t), and a repeated (slot, t) returns the stored result instead of stepping
+again, while a gap (a dropped step) raises. Every step's result feeds the next step's policy
+input, so none is dropped in practice. Resets are deterministic from the key: the same
+(key, task) gives the same episode, whichever slot it lands in.
+
+Tasks: `metaworld.ML1(<name>-v3, seed=TASK_SPLIT_SEED)` gives 50 train and 50 test goals; ids
+0..14 are its first 15 train tasks, 15..19 its first 5 test tasks. The goal is hidden: the last
+3 observation entries (the goal position) are zero, as in ML1's partially observable setting,
+and are zeroed again here.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import socket
+import subprocess
+import sys
+from multiprocessing.connection import Connection
+from typing import Dict, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
+
+from envs.metaworld_worker import ACT_DIM, HORIZON, N_TEST, N_TRAIN, OBS_DIM
+
+REPLY_TIMEOUT_S = 120.0
+WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_worker.py")
+
+
+class WorkerDied(RuntimeError):
+    """A Meta-World worker process exited; the message names it and its exit code."""
+
+
+class WorkerPool:
+    """Worker processes for one benchmark; slot s lives in worker s % n_workers. Workers are
+    fresh interpreters running envs/metaworld_worker.py, never forks of this process (fork
+    is unsafe once JAX runs threads, and multiprocessing's spawn re-imports the caller's
+    main script)."""
+
+    def __init__(self, benchmark: str, n_workers: int):
+        self.benchmark = benchmark
+        self.conns, self.procs = [], []
+        for _ in range(n_workers):
+            parent, child = socket.socketpair()
+            proc = subprocess.Popen([sys.executable, WORKER_FILE, benchmark,
+                                     str(TASK_SPLIT_SEED), str(child.fileno())],
+                                    pass_fds=[child.fileno()])
+            child.close()
+            self.conns.append(Connection(parent.detach()))
+            self.procs.append(proc)
+        self.next_slot = 0
+        self.free_slots: set = set()             # slots whose episode has ended
+        # (task, seed) of each slot's current episode: a re-run reset finds its slot again.
+        self.slot_of_reset: Dict[tuple, int] = {}
+        self.reset_of_slot: Dict[int, tuple] = {}
+
+    def _call(self, kind: str, items_by_worker: Dict[int, list]) -> Dict[int, list]:
+        for w, items in items_by_worker.items():
+            self._check_alive(w)
+            self.conns[w].send((kind, items))
+        replies = {}
+        for w in items_by_worker:
+            if not self.conns[w].poll(REPLY_TIMEOUT_S):
+                self._check_alive(w)
+                raise WorkerDied(f"Meta-World worker {w} (pid {self.procs[w].pid}) did not "
+                                 f"answer within {REPLY_TIMEOUT_S:.0f} s")
+            try:
+                status, payload = self.conns[w].recv()
+            except (EOFError, OSError):
+                self._check_alive(w)
+                raise WorkerDied(f"Meta-World worker {w} closed its pipe") from None
+            if status == "error":
+                raise RuntimeError(f"Meta-World worker {w}: {payload}")
+            replies[w] = payload
+        return replies
+
+    def _check_alive(self, w: int) -> None:
+        proc = self.procs[w]
+        if proc.poll() is not None:
+            raise WorkerDied(f"Meta-World worker {w} (pid {proc.pid}) died with exit code "
+                             f"{proc.returncode}; the simulators it held are lost")
+
+    def reset(self, task_ids: np.ndarray, seeds: np.ndarray) -> tuple:
+        """[B] task ids and seeds -> ([B] slots, [B, 39] observations)."""
+        slots = []
+        for task_id, seed in zip(task_ids.tolist(), seeds.tolist()):
+            key = (int(task_id), int(seed))
+            slot = self.slot_of_reset.get(key)
+            if slot is None:   # a fresh episode: a finished episode's simulator, or a new one
+                if self.free_slots:
+                    slot = self.free_slots.pop()
+                    self.slot_of_reset.pop(self.reset_of_slot.pop(slot, None), None)
+                else:
+                    slot, self.next_slot = self.next_slot, self.next_slot + 1
+                self.slot_of_reset[key], self.reset_of_slot[slot] = slot, key
+            slots.append(slot)
+        by_worker: Dict[int, list] = {}
+        order: Dict[int, list] = {}
+        for i, (slot, task_id, seed) in enumerate(zip(slots, task_ids.tolist(), seeds.tolist())):
+            w = slot % len(self.procs)
+            by_worker.setdefault(w, []).append((slot, int(task_id), int(seed)))
+            order.setdefault(w, []).append(i)
+        obs = np.zeros((len(slots), OBS_DIM), np.float32)
+        for w, replies in self._call("reset", by_worker).items():
+            obs[order[w]] = np.stack(replies)
+        return np.asarray(slots, np.int32), obs
+
+    def step(self, slots: np.ndarray, t: np.ndarray, actions: np.ndarray) -> tuple:
+        """[B] slots, [B] step counts, [B, 4] actions -> ([B, 39] obs, [B] rewards)."""
+        by_worker: Dict[int, list] = {}
+        order: Dict[int, list] = {}
+        for i, (slot, step) in enumerate(zip(slots.tolist(), t.tolist())):
+            w = slot % len(self.procs)
+            by_worker.setdefault(w, []).append((slot, step, actions[i]))
+            order.setdefault(w, []).append(i)
+        obs = np.zeros((len(slots), OBS_DIM), np.float32)
+        rewards = np.zeros(len(slots), np.float32)
+        for w, replies in self._call("step", by_worker).items():
+            obs[order[w]] = np.stack([o for o, _ in replies])
+            rewards[order[w]] = [r for _, r in replies]
+        self.free_slots.update(s for s, step in zip(slots.tolist(), t.tolist())
+                               if step + 1 == HORIZON)
+        return obs, rewards
+
+    def close(self) -> None:
+        for conn, proc in zip(self.conns, self.procs):
+            try:
+                conn.send(None)
+            except (OSError, BrokenPipeError):
+                pass
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+_POOLS: Dict[str, WorkerPool] = {}
+
+
+def pool_for(benchmark: str, n_workers: Optional[int] = None) -> WorkerPool:
+    if benchmark not in _POOLS:
+        n = n_workers or min(os.cpu_count() or 1, 16)
+        _POOLS[benchmark] = WorkerPool(benchmark, n)
+    return _POOLS[benchmark]
+
+
+@atexit.register
+def _close_pools() -> None:
+    for pool in _POOLS.values():
+        pool.close()
+    _POOLS.clear()
+
+
+def episode_seed(key: jax.Array) -> jax.Array:
+    """The simulator seed of an episode: a 31-bit integer drawn from its reset key."""
+    return jax.random.randint(key, (), 0, 2 ** 31 - 1)
+
+
+class MetaWorldEnv(Env):
+    benchmark: str
+    obs_dim, act_dim, episode_len = OBS_DIM, ACT_DIM, HORIZON
+    n_train_tasks, n_test_tasks = N_TRAIN, N_TEST
+    action_high = 1.0
+
+    def __init__(self, n_workers: Optional[int] = None):
+        self.n_workers = n_workers
+
+    @property
+    def pool(self) -> WorkerPool:
+        return pool_for(self.benchmark, self.n_workers)
+
+    def sample_tasks(self, key, n):
+        del key   # Meta-World's own sampler fixed them (module docstring)
+        if n > N_TRAIN + N_TEST:
+            raise ValueError(f"{self.name} has {N_TRAIN + N_TEST} tasks; asked for {n}")
+        return {"task_id": jnp.arange(n, dtype=jnp.int32)}
+
+    def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
+        tasks = {"task_id": np.arange(N_TRAIN + N_TEST, dtype=np.int32)}
+        return TaskSplit(tasks, np.arange(N_TRAIN), np.arange(N_TRAIN, N_TRAIN + N_TEST), seed)
+
+    def _host_reset(self, task_ids, seeds):
+        shape = np.shape(task_ids)
+        slots, obs = self.pool.reset(np.asarray(task_ids).reshape(-1),
+                                     np.asarray(seeds).reshape(-1))
+        return slots.reshape(shape), obs.reshape(shape + (OBS_DIM,))
+
+    def _host_step(self, slots, t, actions):
+        shape = np.shape(slots)
+        obs, rewards = self.pool.step(np.asarray(slots).reshape(-1), np.asarray(t).reshape(-1),
+                                      np.asarray(actions, np.float32).reshape(-1, ACT_DIM))
+        return obs.reshape(shape + (OBS_DIM,)), rewards.reshape(shape)
+
+    def reset(self, key, task):
+        seed = episode_seed(key)
+        slot, obs = jax.pure_callback(
+            self._host_reset, (jax.ShapeDtypeStruct((), jnp.int32),
+                               jax.ShapeDtypeStruct((OBS_DIM,), jnp.float32)),
+            task["task_id"], seed, vmap_method="broadcast_all")
+        return State(obs=obs, reward=jnp.zeros(()), done=jnp.array(False),
+                     t=jnp.zeros((), jnp.int32), physics={"slot": slot}, task=task)
+
+    def step(self, state, action):
+        action = jnp.clip(action, -self.action_high, self.action_high)
+        obs, reward = jax.pure_callback(
+            self._host_step, (jax.ShapeDtypeStruct((OBS_DIM,), jnp.float32),
+                              jax.ShapeDtypeStruct((), jnp.float32)),
+            state.physics["slot"], state.t, action, vmap_method="broadcast_all")
+        t = state.t + 1
+        return State(obs=obs, reward=reward, done=t >= HORIZON, t=t, physics=state.physics,
+                     task=state.task)
+
+
+class Reach(MetaWorldEnv):
+    name, benchmark = "reach", "reach-v3"
+
+
+class Sweep(MetaWorldEnv):
+    name, benchmark = "sweep", "sweep-v3"
+
+
+class DoorLock(MetaWorldEnv):
+    name, benchmark = "door_lock", "door-lock-v3"

@@ -1,0 +1,106 @@
+"""Meta-World through the host callback: same trajectory as driving the env directly, under
+jit and vmap; goal hidden; re-run steps idempotent; slots recycled; a dead worker reported."""
+import os
+import signal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.metaworld_env import WorkerDied, WorkerPool, episode_seed
+from envs.metaworld_worker import HORIZON, make_tasks
+
+STEPS = 25
+
+
+@pytest.fixture(scope="module")
+def reach():
+    return envs.make("reach", n_workers=2)
+
+
+def _rollout(env, actions):
+    def run(task, key):
+        state = env.reset(key, task)
+
+        def step(state, a):
+            state = env.step(state, a)
+            return state, (state.obs, state.reward)
+        return jax.lax.scan(step, state, actions)[1]
+    return run
+
+
+def test_matches_direct_metaworld_under_jit_and_vmap(reach):
+    tasks = jax.tree.map(jnp.asarray, reach.task_split().select([0, 17]))
+    keys = jax.random.split(jax.random.key(0), (2, 2))
+    actions = jax.random.uniform(jax.random.key(1), (STEPS, 4), minval=-1, maxval=1)
+    run = _rollout(reach, actions)
+    obs, rewards = jax.jit(jax.vmap(lambda t, ks: jax.vmap(lambda k: run(t, k))(ks)))(tasks, keys)
+    assert obs.shape == (2, 2, STEPS, 39) and rewards.shape == (2, 2, STEPS)
+    env_class, mw_tasks = make_tasks("reach-v3", 2024)
+    for i, task_id in ((0, 0), (1, 17)):
+        for j in range(2):
+            direct = env_class()
+            direct.set_task(mw_tasks[task_id])
+            direct.reset(seed=int(episode_seed(keys[i, j])))
+            for t, a in enumerate(np.asarray(actions)):
+                o, r, *_ = direct.step(a.astype(np.float32))
+                np.testing.assert_allclose(obs[i, j, t, :36], o[:36], atol=1e-6)
+                assert rewards[i, j, t] == pytest.approx(r, abs=1e-5)
+    # Unbatched, under jit only.
+    single = jax.jit(run)(jax.tree.map(lambda x: x[0], tasks), keys[0, 0])
+    np.testing.assert_allclose(single[0], obs[0, 0], atol=1e-6)
+
+
+def test_goal_is_hidden_and_tasks_differ(reach):
+    tasks = jax.tree.map(jnp.asarray, reach.task_split().select([0, 1, 15]))
+    states = jax.jit(jax.vmap(reach.reset, in_axes=(None, 0)))(jax.random.key(2), tasks)
+    assert float(jnp.abs(states.obs[:, 36:]).max()) == 0.0
+    assert reach.obs_dim == 39 and reach.act_dim == 4 and reach.episode_len == 500
+    split = reach.task_split()
+    assert len(split.train_ids) == 15 and len(split.test_ids) == 5
+    # Different tasks: different object positions after reset with the same key.
+    assert float(jnp.abs(states.obs[0] - states.obs[1]).max()) > 1e-3
+
+
+def test_rerun_step_is_idempotent_and_slots_are_recycled():
+    pool = WorkerPool("reach-v3", 1)
+    try:
+        slots, _ = pool.reset(np.array([0]), np.array([5]))
+        a = np.zeros((1, 4), np.float32)
+        first = pool.step(slots, np.array([0]), a)
+        again = pool.step(slots, np.array([0]), a)            # the compiler re-ran a step
+        np.testing.assert_array_equal(first[0], again[0])
+        second = pool.step(slots, np.array([1]), a)
+        assert not np.array_equal(first[0], second[0])
+        with pytest.raises(RuntimeError, match="a step was skipped"):
+            pool.step(slots, np.array([5]), a)
+        # A finished episode's simulator serves the next reset.
+        for t in range(2, HORIZON):
+            pool.step(slots, np.array([t]), a)
+        new_slots, _ = pool.reset(np.array([1]), np.array([6]))
+        assert new_slots.tolist() == slots.tolist() and pool.next_slot == 1
+    finally:
+        pool.close()
+
+
+def test_dead_worker_is_a_clear_error_not_a_hang():
+    pool = WorkerPool("reach-v3", 1)
+    try:
+        slots, _ = pool.reset(np.array([0]), np.array([1]))
+        os.kill(pool.procs[0].pid, signal.SIGKILL)
+        pool.procs[0].wait(timeout=10)
+        with pytest.raises(WorkerDied, match="died with exit code -9"):
+            pool.step(slots, np.array([0]), np.zeros((1, 4), np.float32))
+    finally:
+        pool.close()
+
+
+@pytest.mark.parametrize("name", ["sweep", "door_lock"])
+def test_other_benchmarks_step(name):
+    env = envs.make(name, n_workers=1)
+    task = jax.tree.map(lambda x: jnp.asarray(x[0]), env.task_split().tasks)
+    obs, rewards = jax.jit(_rollout(env, jnp.zeros((3, 4))))(task, jax.random.key(0))
+    assert obs.shape == (3, 39) and np.isfinite(np.asarray(rewards)).all()
+    assert float(jnp.abs(obs[:, 36:]).max()) == 0.0
