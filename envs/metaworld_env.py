@@ -51,7 +51,7 @@ class WorkerPool:
     is unsafe once JAX runs threads, and multiprocessing's spawn re-imports the caller's
     main script)."""
 
-    def __init__(self, benchmark: str, n_workers: int):
+    def __init__(self, benchmark: str, n_workers: int, max_slots: int = 4096):
         self.benchmark = benchmark
         self.conns, self.procs = [], []
         for _ in range(n_workers):
@@ -67,13 +67,21 @@ class WorkerPool:
         # (task, seed) of each slot's current episode: a re-run reset finds its slot again.
         self.slot_of_reset: Dict[tuple, int] = {}
         self.reset_of_slot: Dict[int, tuple] = {}
+        self.reset_tick: Dict[int, int] = {}     # when each slot was last reset
+        self.tick = 0
+        self.max_slots = max_slots
 
-    def _call(self, kind: str, items_by_worker: Dict[int, list]) -> Dict[int, list]:
-        for w, items in items_by_worker.items():
+    def _call(self, kind: str, slots: np.ndarray, second: np.ndarray, third: np.ndarray
+              ) -> Dict[int, tuple]:
+        """Sends each worker its slots' share of the batch at once; returns, per worker, the
+        batch positions it served and its reply."""
+        owner = slots % len(self.procs)
+        shares = {int(w): np.flatnonzero(owner == w) for w in np.unique(owner)}
+        for w, ids in shares.items():
             self._check_alive(w)
-            self.conns[w].send((kind, items))
+            self.conns[w].send((kind, (slots[ids], second[ids], third[ids])))
         replies = {}
-        for w in items_by_worker:
+        for w, ids in shares.items():
             if not self.conns[w].poll(REPLY_TIMEOUT_S):
                 self._check_alive(w)
                 raise WorkerDied(f"Meta-World worker {w} (pid {self.procs[w].pid}) did not "
@@ -85,7 +93,7 @@ class WorkerPool:
                 raise WorkerDied(f"Meta-World worker {w} closed its pipe") from None
             if status == "error":
                 raise RuntimeError(f"Meta-World worker {w}: {payload}")
-            replies[w] = payload
+            replies[w] = (ids, payload)
         return replies
 
     def _check_alive(self, w: int) -> None:
@@ -101,37 +109,31 @@ class WorkerPool:
             key = (int(task_id), int(seed))
             slot = self.slot_of_reset.get(key)
             if slot is None:   # a fresh episode: a finished episode's simulator, or a new one
+                if not self.free_slots and self.next_slot >= self.max_slots:
+                    # Every simulator is taken: recycle the longest-running one (an episode
+                    # abandoned before its end; were it still running, its next step fails).
+                    self.free_slots.add(min(self.reset_of_slot, key=self.reset_tick.get))
                 if self.free_slots:
                     slot = self.free_slots.pop()
                     self.slot_of_reset.pop(self.reset_of_slot.pop(slot, None), None)
                 else:
                     slot, self.next_slot = self.next_slot, self.next_slot + 1
                 self.slot_of_reset[key], self.reset_of_slot[slot] = slot, key
+            self.tick += 1
+            self.reset_tick[slot] = self.tick
             slots.append(slot)
-        by_worker: Dict[int, list] = {}
-        order: Dict[int, list] = {}
-        for i, (slot, task_id, seed) in enumerate(zip(slots, task_ids.tolist(), seeds.tolist())):
-            w = slot % len(self.procs)
-            by_worker.setdefault(w, []).append((slot, int(task_id), int(seed)))
-            order.setdefault(w, []).append(i)
+        slots = np.asarray(slots, np.int64)
         obs = np.zeros((len(slots), OBS_DIM), np.float32)
-        for w, replies in self._call("reset", by_worker).items():
-            obs[order[w]] = np.stack(replies)
-        return np.asarray(slots, np.int32), obs
+        for w, (ids, reply) in self._call("reset", slots, task_ids, seeds).items():
+            obs[ids] = reply
+        return slots.astype(np.int32), obs
 
     def step(self, slots: np.ndarray, t: np.ndarray, actions: np.ndarray) -> tuple:
         """[B] slots, [B] step counts, [B, 4] actions -> ([B, 39] obs, [B] rewards)."""
-        by_worker: Dict[int, list] = {}
-        order: Dict[int, list] = {}
-        for i, (slot, step) in enumerate(zip(slots.tolist(), t.tolist())):
-            w = slot % len(self.procs)
-            by_worker.setdefault(w, []).append((slot, step, actions[i]))
-            order.setdefault(w, []).append(i)
         obs = np.zeros((len(slots), OBS_DIM), np.float32)
         rewards = np.zeros(len(slots), np.float32)
-        for w, replies in self._call("step", by_worker).items():
-            obs[order[w]] = np.stack([o for o, _ in replies])
-            rewards[order[w]] = [r for _, r in replies]
+        for w, (ids, (o, r)) in self._call("step", slots, t, actions).items():
+            obs[ids], rewards[ids] = o, r
         self.free_slots.update(s for s, step in zip(slots.tolist(), t.tolist())
                                if step + 1 == HORIZON)
         return obs, rewards

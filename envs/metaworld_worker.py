@@ -33,8 +33,10 @@ def _hide_goal(obs) -> np.ndarray:
 
 
 def _worker(benchmark: str, seed: int, conn) -> None:
-    """Serves ("reset", [(slot, task_id, seed)]) and ("step", [(slot, t, action)]) until
-    None; each reply is ("ok", results) or ("error", message)."""
+    """Serves ("reset", (slots, task_ids, seeds)) -> observations [n, 39] and
+    ("step", (slots, t, actions [n, 4])) -> (observations [n, 39], rewards [n]) until None;
+    every reply is ("ok", result) or ("error", message). Arrays travel whole, one message per
+    batch, so the per-env cost is the simulator's own."""
     env_class, tasks = make_tasks(benchmark, seed)
     envs: Dict[int, object] = {}
     last: Dict[int, tuple] = {}       # slot -> (t, obs, reward) of its latest step
@@ -42,32 +44,29 @@ def _worker(benchmark: str, seed: int, conn) -> None:
         message = conn.recv()
         if message is None:
             return
-        kind, items = message
-        replies = []
+        kind, (slots, second, third) = message
+        obs_out = np.zeros((len(slots), OBS_DIM), np.float32)
+        rewards_out = np.zeros(len(slots), np.float32)
         try:
-            for item in items:
+            for i, slot in enumerate(slots.tolist()):
                 if kind == "reset":
-                    slot, task_id, seed = item
                     env = envs.get(slot)
                     if env is None:
                         env = envs[slot] = env_class()
-                    env.set_task(tasks[task_id])
-                    obs, _ = env.reset(seed=seed)
+                    env.set_task(tasks[int(second[i])])
+                    obs, _ = env.reset(seed=int(third[i]))
                     last[slot] = (0, _hide_goal(obs), 0.0)
-                    replies.append(last[slot][1])
                 else:
-                    slot, t, action = item
+                    t = int(second[i])
                     done_t, obs, reward = last[slot]
-                    if t == done_t - 1 and slot in envs:   # a re-run of the same step
-                        replies.append((obs, reward))
-                        continue
-                    if t != done_t:
+                    if t != done_t and not t == done_t - 1:
                         raise RuntimeError(f"slot {slot} is at step {done_t}, asked for step "
                                            f"{t}: a step was skipped")
-                    obs, reward, _, _, _ = envs[slot].step(np.asarray(action, np.float32))
-                    last[slot] = (t + 1, _hide_goal(obs), float(reward))
-                    replies.append(last[slot][1:])
-            conn.send(("ok", replies))
+                    if t == done_t:   # (t == done_t - 1: a re-run; the stored result stands)
+                        obs, reward, _, _, _ = envs[slot].step(third[i])
+                        last[slot] = (t + 1, _hide_goal(obs), float(reward))
+                obs_out[i], rewards_out[i] = last[slot][1], last[slot][2]
+            conn.send(("ok", obs_out if kind == "reset" else (obs_out, rewards_out)))
         except Exception as err:   # reported to the caller, who raises it
             conn.send(("error", f"{type(err).__name__}: {err}"))
 

@@ -230,6 +230,41 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000), "cheetah_dir": (10000, 
                     "hopper_param": (10000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000)}.items():
     _ENV_PRESETS[_env] = _mujoco_presets(*_args)
+def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
+    """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task); default and
+    smoke shrink everything for a CPU (each step is a host call into a CPU simulator)."""
+    return {
+        "paper": {
+            "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000),
+            "data": dict(episodes_per_task=300),
+            "world_model": dict(steps=50000, valid_every=2500),
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=500000),
+        },
+        "default": {
+            "sac": dict(total_steps=4000, warmup_steps=1000, save_every=1000, hidden=64,
+                        batch_size=64, score_episodes=1, random_episodes=2),
+            "data": dict(episodes_per_task=6),
+            "world_model": dict(steps=1000, valid_every=500, batch_size=256),
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
+                            d_model=64, mlp_dim=256, batch_size=32, log_every=250),
+            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=2),
+        },
+        "smoke": {
+            "sac": dict(total_steps=1000, warmup_steps=500, save_every=500, hidden=32,
+                        batch_size=32, score_episodes=1, random_episodes=1),
+            "data": dict(episodes_per_task=2),
+            "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
+                                batch_size=32),
+            "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32,
+                            mlp_dim=64, n_layers=1, batch_size=16, log_every=25),
+            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+        },
+    }
+
+
+# Meta-DT learning rate per Meta-World env (paper Table 7).
+for _env, _lr in {"reach": 1e-7, "sweep": 1e-6, "door_lock": 1e-6}.items():
+    _ENV_PRESETS[_env] = _metaworld_presets(_lr)
 for _name in ("paper", "default", "smoke"):
     PRESETS.register(_name, _name)
 

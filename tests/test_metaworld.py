@@ -104,3 +104,14 @@ def test_other_benchmarks_step(name):
     obs, rewards = jax.jit(_rollout(env, jnp.zeros((3, 4))))(task, jax.random.key(0))
     assert obs.shape == (3, 39) and np.isfinite(np.asarray(rewards)).all()
     assert float(jnp.abs(obs[:, 36:]).max()) == 0.0
+
+
+def test_abandoned_episodes_are_recycled_when_the_pool_is_full():
+    pool = WorkerPool("reach-v3", 1, max_slots=2)
+    try:
+        first, _ = pool.reset(np.array([0, 1]), np.array([1, 2]))     # two unfinished episodes
+        third, _ = pool.reset(np.array([2]), np.array([3]))
+        assert third[0] == first[0] and pool.next_slot == 2            # the oldest is reused
+        pool.step(third, np.array([0]), np.zeros((1, 4), np.float32))
+    finally:
+        pool.close()
