@@ -198,7 +198,10 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
     for trying the pipeline); smoke = seconds plus MJX compile time."""
     return {
         "paper": {
-            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=10000),
+            # Table 4's steps, warm-up and checkpoint interval per task; 50 envs per task in
+            # lock step with 25 updates after each step of them (README: SAC schedule).
+            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=10000,
+                        envs_per_task=50, updates_per_iteration=25),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps),
         },

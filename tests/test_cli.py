@@ -50,6 +50,30 @@ def test_smoke_pipeline_writes_results(smoke_run):
                for f in os.listdir(os.path.join(out, "logs", "tensorboard")))
 
 
+def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
+    """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
+    in a fresh cache: the same numbers to the bit on CPU."""
+    _, _, out, _ = smoke_run
+    proc = _cli("--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
+                "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    a = json.load(open(os.path.join(out, "results.json")))
+    b = json.load(open(tmp_path / "again" / "results.json"))
+    for key in ("test_return_per_seed", "train_return_per_seed", "test_episode_returns",
+                "meta_dt_loss_curve", "target_return", "dataset_return_mean"):
+        assert a[key] == b[key], key
+
+
+def test_eval_curve_along_training(tmp_path, smoke_run):
+    _, cache, _, _ = smoke_run
+    out = tmp_path / "curve"
+    assert main(["--env", "point_robot", "--preset", "smoke", "--quiet", "--out", str(out),
+                 "--cache", cache, "--set", "eval.eval_every=50"]) == 0
+    curve = json.load(open(out / "results.json"))["test_return_curve"]
+    assert curve["steps"] == [50, 100] and len(curve["per_seed"]) == 2
+    assert "test_zero_shot" in open(out / "logs" / "meta_dt.csv").readline()
+
+
 def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
     root, cache, _, _ = smoke_run
     out = str(root / "few")
@@ -75,8 +99,8 @@ def _one_error_line(capsys, argv, match):
 
 @pytest.mark.parametrize("argv,match", [
     (["--env", "point_robo"],
-     "unknown env 'point_robo'; valid envs: ant_dir, cheetah_dir, cheetah_vel, hopper_param, "
-     "point_robot, walker_param"),
+     "unknown env 'point_robo'; valid envs: ant_dir, ant_dir_ood, cheetah_dir, cheetah_vel, "
+     "door_lock, hopper_param, point_robot, reach, sweep, walker_param"),
     (["--env", "point_robot", "--mode", "one_shot"], "mode must be one of zero_shot, few_shot"),
     (["--env", "point_robot", "--dataset", "random"], "dataset must be one of medium, expert"),
     (["--env", "point_robot", "--algo", "bc"], "unknown algo 'bc'"),

@@ -21,6 +21,13 @@ def test_paper_presets_follow_tables_4_and_6():
         assert (c.meta_dt.seq_len, c.meta_dt.prompt_len, c.meta_dt.lr, c.meta_dt.steps) == \
             (20, 5, lr, steps)
         assert c.world_model.context_horizon == 4 and c.meta_dt.batch_size == 128
+    for env, lr in (("reach", 1e-7), ("sweep", 1e-6), ("door_lock", 1e-6)):   # Tables 4 and 7
+        c = resolve(env, "paper")
+        assert (c.sac.total_steps, c.sac.warmup_steps, c.sac.save_every) == \
+            (200000, 5000, 1000)
+        assert c.data.episodes_per_task == 300
+        assert (c.meta_dt.seq_len, c.meta_dt.prompt_len, c.meta_dt.lr, c.meta_dt.steps) == \
+            (20, 5, lr, 500000)
 
 
 def test_algorithms_are_configs_of_one_backbone():
