@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from experiments.run import main
@@ -62,6 +63,23 @@ def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     for key in ("test_return_per_seed", "train_return_per_seed", "test_episode_returns",
                 "meta_dt_loss_curve", "target_return", "dataset_return_mean"):
         assert a[key] == b[key], key
+
+
+def test_vmapped_seeds_equal_seeds_run_one_by_one(tmp_path, smoke_run):
+    """Seed 1 of the two-seed program equals seed 1 trained and evaluated alone."""
+    _, cache, out, _ = smoke_run
+    alone = tmp_path / "seed1"
+    assert main(["--env", "point_robot", "--preset", "smoke", "--quiet", "--seed", "1",
+                 "--out", str(alone), "--cache", str(_copy_datasets(cache, tmp_path))]) == 0
+    both = json.load(open(os.path.join(out, "results.json")))
+    one = json.load(open(alone / "results.json"))
+    assert one["seeds"] == [1]
+    np.testing.assert_allclose(one["test_return_per_seed"], both["test_return_per_seed"][1:],
+                               rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(one["test_episode_returns"][0]),
+                               np.asarray(both["test_episode_returns"][1]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(one["meta_dt_loss_curve"])[:, 0],
+                               np.asarray(both["meta_dt_loss_curve"])[:, 1], rtol=1e-5)
 
 
 def test_eval_curve_along_training(tmp_path, smoke_run):
