@@ -150,6 +150,16 @@ class WorkerPool:
                 proc.kill()
 
 
+def worker_failure(err: BaseException) -> Optional[str]:
+    """The one-line cause when `err` is a host-callback failure of a Meta-World worker (JAX
+    wraps it in a JaxRuntimeError carrying the traceback text), else None."""
+    for line in str(err).splitlines():
+        for marker in ("WorkerDied: ", "RuntimeError: Meta-World worker"):
+            if marker in line:
+                return line[line.index(marker):].replace("RuntimeError: ", "", 1)
+    return None
+
+
 _POOLS: Dict[str, WorkerPool] = {}
 
 

@@ -111,6 +111,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:   # a simulator process behind a host callback died
+        from envs.metaworld_env import worker_failure
+        cause = worker_failure(err)
+        if cause is None:
+            raise
+        print(f"error: {cause}", file=sys.stderr)
+        return 2
     se = f" ± {results['test_return_se']:.2f}" if len(results["seeds"]) > 1 else ""
     print(f"{cfg.env} {cfg.dataset} {cfg.algo} {cfg.mode}: test return "
           f"{results['test_return_mean']:.2f}{se} (train tasks {results['train_return_mean']:.2f})"

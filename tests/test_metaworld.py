@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.metaworld_env import WorkerDied, WorkerPool, episode_seed
+from envs.metaworld_env import WorkerDied, WorkerPool, episode_seed, worker_failure
 from envs.metaworld_worker import HORIZON, make_tasks
 
 STEPS = 25
@@ -115,3 +115,22 @@ def test_abandoned_episodes_are_recycled_when_the_pool_is_full():
         pool.step(third, np.array([0]), np.zeros((1, 4), np.float32))
     finally:
         pool.close()
+
+
+def test_dead_worker_inside_jit_surfaces_as_one_line():
+    """The CLI prints `worker_failure`'s line for a worker that died under a jitted step."""
+    from envs import metaworld_env
+    shared = metaworld_env._POOLS.pop("reach-v3", None)     # this test kills its own pool
+    if shared is not None:
+        shared.close()
+    env = envs.make("reach", n_workers=1)
+    try:
+        state = jax.jit(env.reset)(jax.random.key(0), {"task_id": jnp.int32(0)})
+        os.kill(env.pool.procs[0].pid, signal.SIGKILL)
+        env.pool.procs[0].wait(timeout=10)
+        with pytest.raises(Exception) as info:
+            jax.block_until_ready(jax.jit(env.step)(state, jnp.zeros(4)))
+        cause = worker_failure(info.value)
+        assert cause.startswith("WorkerDied: Meta-World worker 0") and "exit code -9" in cause
+    finally:
+        metaworld_env._POOLS.pop("reach-v3").close()
