@@ -193,6 +193,18 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
 }
 
 
+# Shared by the MuJoCo and Meta-World presets (K = 20, k = 5 as in the paper, small width).
+_CPU_TRANSFORMER = dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
+                        d_model=64, mlp_dim=256, batch_size=32, log_every=250)
+_SMOKE_LEARNERS = {
+    "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
+                        batch_size=32),
+    "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32, mlp_dim=64,
+                    n_layers=1, batch_size=16, log_every=25),
+    "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+}
+
+
 def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict[str, dict]]:
     """MuJoCo envs: paper = Tables 4 and 6 (Medium); default = a few CPU minutes (weak data,
     for trying the pipeline); smoke = seconds plus MJX compile time."""
@@ -210,19 +222,14 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
                         batch_size=64, score_episodes=2, random_episodes=4),
             "data": dict(episodes_per_task=10),
             "world_model": dict(steps=2000, valid_every=500, batch_size=256),
-            "meta_dt": dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
-                            d_model=64, mlp_dim=256, batch_size=32, log_every=250),
+            "meta_dt": _CPU_TRANSFORMER,
             "eval": dict(zero_shot_episodes=2, few_shot_episodes=3, train_tasks_evaluated=2),
         },
         "smoke": {
             "sac": dict(total_steps=400, warmup_steps=200, save_every=200, hidden=32,
                         batch_size=32, score_episodes=1, random_episodes=1),
             "data": dict(episodes_per_task=4),
-            "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
-                                batch_size=32),
-            "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32,
-                            mlp_dim=64, n_layers=1, batch_size=16, log_every=25),
-            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+            **_SMOKE_LEARNERS,
         },
     }
 
@@ -233,6 +240,8 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000), "cheetah_dir": (10000, 
                     "hopper_param": (10000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000)}.items():
     _ENV_PRESETS[_env] = _mujoco_presets(*_args)
+
+
 def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
     """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task); default and
     smoke shrink everything for a CPU (each step is a host call into a CPU simulator)."""
@@ -248,19 +257,14 @@ def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
                         batch_size=64, score_episodes=1, random_episodes=2),
             "data": dict(episodes_per_task=6),
             "world_model": dict(steps=1000, valid_every=500, batch_size=256),
-            "meta_dt": dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
-                            d_model=64, mlp_dim=256, batch_size=32, log_every=250),
+            "meta_dt": _CPU_TRANSFORMER,
             "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=2),
         },
         "smoke": {
             "sac": dict(total_steps=1000, warmup_steps=500, save_every=500, hidden=32,
                         batch_size=32, score_episodes=1, random_episodes=1),
             "data": dict(episodes_per_task=2),
-            "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
-                                batch_size=32),
-            "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32,
-                            mlp_dim=64, n_layers=1, batch_size=16, log_every=25),
-            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+            **_SMOKE_LEARNERS,
         },
     }
 
