@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     # argparse's own usage errors already print one line and exit 2.
     args = parser.parse_args(argv)
     from metadt_jax.config import resolve
-    from metadt_jax.errors import USER_ERRORS
+    from metadt_jax.errors import error_line
     try:
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
         devices = _int("devices", args.devices)
@@ -105,18 +105,17 @@ def main(argv=None) -> int:
         from metadt_jax.pipeline import run
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
                       checkpoint_every_s=checkpoint_every, devices=devices)
-    except (UsageError, *USER_ERRORS) as err:
+    except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    except Exception as err:   # a simulator process behind a host callback died
-        from envs.metaworld_env import worker_failure
-        cause = worker_failure(err)
-        if cause is None:
+    except Exception as err:
+        line = error_line(err)
+        if line is None:
             raise
-        print(f"error: {cause}", file=sys.stderr)
+        print(f"error: {line}", file=sys.stderr)
         return 2
     se = f" ± {results['test_return_se']:.2f}" if len(results["seeds"]) > 1 else ""
     print(f"{cfg.env} {cfg.dataset} {cfg.algo} {cfg.mode}: test return "

@@ -23,3 +23,13 @@ class NonFiniteError(MetaDTError):
 
 
 USER_ERRORS = (MetaDTError, UnknownNameError)
+
+
+def error_line(err: BaseException):
+    """The one line a CLI prints for an error caused by input or by a simulator process (a
+    Meta-World worker that died behind a host callback, which JAX wraps in its own runtime
+    error), or None for a bug, whose traceback must show."""
+    if isinstance(err, USER_ERRORS):
+        return str(err)
+    from envs.metaworld_env import worker_failure
+    return worker_failure(err)

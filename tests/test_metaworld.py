@@ -10,6 +10,7 @@ import pytest
 
 import envs
 from envs.metaworld_env import WorkerDied, WorkerPool, episode_seed, worker_failure
+from metadt_jax.errors import error_line
 from envs.metaworld_worker import HORIZON, make_tasks
 
 STEPS = 25
@@ -132,5 +133,6 @@ def test_dead_worker_inside_jit_surfaces_as_one_line():
             jax.block_until_ready(jax.jit(env.step)(state, jnp.zeros(4)))
         cause = worker_failure(info.value)
         assert cause.startswith("WorkerDied: Meta-World worker 0") and "exit code -9" in cause
+        assert error_line(info.value) == cause      # what run and sweep print
     finally:
         metaworld_env._POOLS.pop("reach-v3").close()
