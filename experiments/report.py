@@ -68,7 +68,9 @@ def study_of(run: dict) -> Optional[Tuple[str, int]]:
 
 def paper_figure(paper: dict, run_key: Tuple[str, str, str, str]) -> Optional[Tuple[float, float]]:
     env, dataset, mode, algo = run_key
-    table = paper.get(f"{mode}_{dataset}", {}).get(env, {})
+    # Meta-World figures sit in their own table (paper App. F).
+    table = (paper.get(f"{mode}_{dataset}", {}).get(env)
+             or paper.get(f"{mode}_{dataset}_metaworld", {}).get(env, {}))
     if algo in table:
         return tuple(table[algo])
     if mode == "few_shot" and dataset == "medium":

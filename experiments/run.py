@@ -12,7 +12,7 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     from envs import registered_names
-    from metadt_jax.config import ALGOS, DATASETS, MODES, PRESETS
+    from metadt_jax.config import DATASETS, MODES, PRESETS, algo_names
     p = argparse.ArgumentParser(
         prog="python -m experiments.run",
         description="Generate the offline datasets (per-task SAC), pretrain the context-aware "
@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", default="medium",
                    help=f"offline data type: {', '.join(DATASETS)} (default medium)")
     p.add_argument("--algo", default="meta_dt",
-                   help=f"algorithm or ablation: {', '.join(ALGOS.names())} (default meta_dt)")
+                   help=f"algorithm or ablation: {', '.join(algo_names())} (default meta_dt; "
+                        "corro and csro are the TD-based baselines)")
     p.add_argument("--preset", default="default",
                    help=f"hyperparameters: {', '.join(PRESETS.names())}; paper = the paper's "
                         "tables (GPU), default = minutes on a 2-core CPU, smoke = seconds")
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default ./cache)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
                    help="override one config value, e.g. --set meta_dt.steps=2000 (repeatable; "
-                        "stages: sac, data, world_model, meta_dt, eval, split)")
+                        "stages: sac, data, world_model, meta_dt, eval, split; td, corro, csro "
+                        "for the TD baselines)")
     p.add_argument("--checkpoint-every", default="30", metavar="SECONDS",
                    help="save the state of long stages this often, so a killed run resumes "
                         "when restarted with the same command (default 30)")

@@ -10,9 +10,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
-from envs.registry import Registry
+from envs.registry import Registry, UnknownNameError
+from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_ALGOS,
+                                         resolve_stages, validate_stages)
 from metadt_jax.errors import ConfigError
 
 
@@ -132,11 +134,18 @@ class RunConfig:
     meta_dt: MetaDTConfig
     eval: EvalConfig
     split: SplitConfig = SplitConfig()
+    # The TD-based baselines' stages (metadt_jax/baselines): set for --algo corro|csro only.
+    td: Optional[TDConfig] = None
+    corro: Optional[CORROConfig] = None
+    csro: Optional[CSROConfig] = None
 
     def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every stage; the baseline stages only where set (DT-family dicts are unchanged)."""
+        return {k: v for k, v in dataclasses.asdict(self).items()
+                if not (k in BASELINE_STAGES and v is None)}
 
 
+BASELINE_STAGES = ("td", "corro", "csro")
 MODES = ("zero_shot", "few_shot")
 DATASETS = ("medium", "expert", "mixed")
 CHOICES = {
@@ -161,6 +170,18 @@ ALGOS.register("generalized_dt", lambda c: dataclasses.replace(
 ALGOS.register("wo_context", lambda c: dataclasses.replace(c, use_context=False))
 ALGOS.register("wo_com", lambda c: dataclasses.replace(c, prompt_selection="random"))
 ALGOS.register("wo_prompt", lambda c: dataclasses.replace(c, use_prompt=False))
+# The TD-based baselines (CORRO, CSRO) have their own stages: metadt_jax/baselines, TD_ALGOS.
+
+
+def algo_names() -> list:
+    """Every algorithm --algo accepts: the DT family (ALGOS) and the TD baselines."""
+    return sorted(ALGOS.names() + TD_ALGOS.names())
+
+
+def check_algo(algo: str) -> str:
+    if algo not in ALGOS and algo not in TD_ALGOS:
+        raise UnknownNameError(f"unknown algo {algo!r}; valid algos: {', '.join(algo_names())}")
+    return algo
 
 # Presets: per env, stage -> field overrides. "paper" follows the paper's Tables 4 and 6; the
 # default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds.
@@ -210,9 +231,11 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
     for trying the pipeline); smoke = seconds plus MJX compile time."""
     return {
         "paper": {
-            # Table 4's steps, warm-up and checkpoint interval per task; 50 envs per task in
-            # lock step with 25 updates after each step of them (README: SAC schedule).
-            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=10000,
+            # Table 4's steps and warm-up per task; 50 envs per task in lock step with 25
+            # updates after each step of them (README: SAC schedule). Checkpoints every 2k
+            # steps, not Table 4's 10k: in an H100 Cheetah-Vel run at 10k, the Medium range
+            # fell between checkpoints on many tasks (17 of 50 took the first checkpoint).
+            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
                         envs_per_task=50, updates_per_iteration=25),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps),
@@ -283,7 +306,7 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     from envs import ENVS
     ENVS.check(env)
     PRESETS.check(preset)
-    ALGOS.check(algo)
+    check_algo(algo)
     _check_choice("mode", mode, MODES)
     _check_choice("dataset", dataset, DATASETS)
     if env not in _ENV_PRESETS:
@@ -292,6 +315,7 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     stage_overrides = {k: dict(v) for k, v in _ENV_PRESETS[env][preset].items()}
     for stage, fields in (overrides or {}).items():
         stage_overrides.setdefault(stage, {}).update(fields)
+    baseline_stages = resolve_stages(env, preset, algo, stage_overrides)
     stages = {}
     for stage, cls in (("sac", SACConfig), ("data", DatasetConfig),
                        ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),
@@ -304,10 +328,11 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
         stages[stage] = cls(**fields)
     if stage_overrides:
         raise ConfigError(f"unknown config stage(s) {sorted(stage_overrides)}; valid: "
-                          "sac, data, world_model, meta_dt, eval, split")
-    stages["meta_dt"] = ALGOS.get(algo)(stages["meta_dt"])
+                          "sac, data, world_model, meta_dt, eval, split, td, corro, csro")
+    if algo in ALGOS:
+        stages["meta_dt"] = ALGOS.get(algo)(stages["meta_dt"])
     cfg = RunConfig(env=env, preset=preset, algo=algo, mode=mode, dataset=dataset, seed=seed,
-                    num_seeds=num_seeds, **stages)
+                    num_seeds=num_seeds, **stages, **baseline_stages)
     validate(cfg)
     return cfg
 
@@ -350,10 +375,16 @@ def validate(cfg: RunConfig) -> None:
     _check(s.total_steps % s.save_every == 0, "sac.total_steps",
            "a multiple of sac.save_every", s.total_steps)
     from envs import ENVS
-    round_steps = s.envs_per_task * ENVS.get(cfg.env).episode_len
-    _check(s.save_every % round_steps == 0, "sac.save_every",
+    from metadt_jax.collect.sac import checkpoint_layout
+    horizon = ENVS.get(cfg.env).episode_len
+    try:
+        checkpoint_layout(s, horizon)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    round_steps = s.envs_per_task * horizon
+    _check(s.total_steps % round_steps == 0, "sac.total_steps",
            f"a multiple of sac.envs_per_task x the episode length (= {round_steps})",
-           s.save_every)
+           s.total_steps)
     _check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
            "0 < low <= high < 1", (d.medium_low, d.medium_high))
     _check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
@@ -371,10 +402,13 @@ def validate(cfg: RunConfig) -> None:
     _check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)
     _check(m.steps % m.log_every == 0, "meta_dt.steps", "a multiple of meta_dt.log_every",
            m.steps)
-    _check(e.eval_every >= 0 and (e.eval_every == 0 or (e.eval_every % m.log_every == 0 and
-                                                        m.steps % e.eval_every == 0)),
-           "eval.eval_every", "0 or a multiple of meta_dt.log_every dividing meta_dt.steps",
-           e.eval_every)
+    if cfg.td is not None:
+        validate_stages(cfg)   # TD baselines: their own steps bound eval.eval_every
+    else:
+        _check(e.eval_every >= 0 and (e.eval_every == 0 or (e.eval_every % m.log_every == 0 and
+                                                            m.steps % e.eval_every == 0)),
+               "eval.eval_every", "0 or a multiple of meta_dt.log_every dividing meta_dt.steps",
+               e.eval_every)
     _check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
     _check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
            m.no_prompt_steps)

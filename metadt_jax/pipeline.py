@@ -187,6 +187,25 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
 
     data_hash = dataset.metadata["generator"]["hash"]
     model_dir = os.path.join(cache, "models", f"{cfg.env}-{cfg.dataset}-{data_hash}")
+    # Evaluation (Alg. 4 / 5): test tasks and the evaluated training tasks in one batch, one
+    # compiled program per mode.
+    n_seeds = len(seeds)
+    split = env.task_split()
+    train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
+    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
+                                                                          train_eval_ids])))
+    eval_keys = seed_keys(seeds, _EVAL_KEY)
+    report = lambda returns, losses, curve: _write_results(
+        cfg, out_dir, dataset, train_ids, test_ids, train_eval_ids, returns, losses, curve,
+        seconds, g_star, dp.n_devices)
+    if cfg.td is not None:   # CORRO / CSRO: their own stages (metadt_jax/baselines)
+        if dp.n_devices > 1:
+            raise ConfigError(f"--devices splits DT-family batches; {cfg.algo} trains on one "
+                              "device (use --devices 1)")
+        from metadt_jax.baselines.pipeline import train_and_evaluate
+        return report(*train_and_evaluate(
+            cfg, env, train_data, eval_tasks, len(test_ids), seeds, model_dir, data_hash,
+            LoopOptions(None, "", checkpoint_every_s, progress, log_dir), seconds))
     wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, cfg.split, seeds)
     wm_dir = os.path.join(model_dir, f"world_model-{wm_hash}")
     t0 = time.perf_counter()
@@ -213,15 +232,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     dt_model, dt_init, _ = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
                                               cfg.world_model.latent_dim, env.episode_len)
     dt_target = jax.eval_shape(jax.vmap(lambda k: dt_init(k).params), seed_keys(seeds, _DT_KEY))
-    # Evaluation (Alg. 4 / 5): test tasks and the evaluated training tasks in one batch, one
-    # compiled program per mode.
     evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_model, wm_model)
-    n_seeds = len(seeds)
-    split = env.task_split()
-    train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
-    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
-                                                                          train_eval_ids])))
-    eval_keys = seed_keys(seeds, _EVAL_KEY)
     run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0, None)))
                 for m in MODES}
     # Prompt-DT / Generalized DT few-shot: the evaluated tasks' top expert trajectories
@@ -271,10 +282,19 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
 
     t0 = time.perf_counter()
     returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params), eval_tasks, eval_keys, demos))
+    seconds["evaluation"] = time.perf_counter() - t0
+    return report(returns, losses, curve)
+
+
+def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_ids, test_ids,
+                   train_eval_ids, returns: np.ndarray, losses, curve, seconds: Dict[str, float],
+                   g_star: float, n_devices: int) -> dict:
+    """results.json (and config.json) of a run from its episode returns [S, task, episode]
+    (test tasks first), training-loss curve [n_logs, S] and test-return curve [n_evals, 2, S]."""
+    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+    n_seeds = len(seeds)
     test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
     train_returns = returns[:, len(test_ids):]
-    seconds["evaluation"] = time.perf_counter() - t0
-
     score = SCORES[cfg.mode]
     test_per_seed_task = np.asarray(score(test_returns))                  # [S, task]
     test_per_seed = test_per_seed_task.mean(1)
@@ -301,7 +321,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             "per_seed": [point[MODES.index(cfg.mode)] for point in curve]},
         "stage_seconds": seconds,
         "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
-        "devices": dp.n_devices,
+        "devices": n_devices,
         "host": platform.node(),
     }
     # Outputs are written last and atomically: a failed run leaves no partial results.

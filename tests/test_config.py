@@ -17,7 +17,7 @@ def test_paper_presets_follow_tables_4_and_6():
                                    ("walker_param", 2000, 5e-5, 100000)):
         c = resolve(env, "paper")
         assert (c.sac.total_steps, c.sac.warmup_steps, c.sac.save_every) == \
-            (500000, warmup, 10000)
+            (500000, warmup, 2000)
         assert (c.meta_dt.seq_len, c.meta_dt.prompt_len, c.meta_dt.lr, c.meta_dt.steps) == \
             (20, 5, lr, steps)
         assert c.world_model.context_horizon == 4 and c.meta_dt.batch_size == 128

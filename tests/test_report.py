@@ -71,3 +71,14 @@ def test_report_errors(tmp_path, capsys):
     assert main([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: no results.json under")
+
+
+def test_paper_figures_of_mujoco_and_metaworld_tables():
+    from experiments.report import PAPER_RESULTS, paper_figure
+    with open(PAPER_RESULTS) as f:
+        paper = json.load(f)
+    assert paper_figure(paper, ("reach", "medium", "few_shot", "meta_dt")) == (2458.83, 162.1)
+    assert paper_figure(paper, ("door_lock", "medium", "few_shot", "csro")) == (2216.67, 116.84)
+    assert paper_figure(paper, ("reach", "medium", "zero_shot", "meta_dt")) is None
+    mujoco = paper["few_shot_medium"]["cheetah_vel"]["meta_dt"]
+    assert paper_figure(paper, ("cheetah_vel", "medium", "few_shot", "meta_dt")) == tuple(mujoco)

@@ -1,11 +1,12 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs
 from metadt_jax.collect.build_datasets import select_medium
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
-from metadt_jax.collect.sac import make_policy, make_sac
+from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig
 
 
@@ -75,3 +76,33 @@ def test_parallel_envs_per_task_fill_the_buffer_in_lock_step():
     # The first round (warm-up) did not update; the second did.
     np.testing.assert_allclose(jax.tree.leaves(ckpts)[0][:, 0], jax.tree.leaves(first_actor)[0])
     assert not np.allclose(jax.tree.leaves(ckpts)[0][:, 1], jax.tree.leaves(first_actor)[0])
+
+
+def test_checkpoints_inside_episode_rounds_match_round_checkpoints():
+    """save_every shorter than a lock-step round (2 envs x 20 steps = 40): checkpoints every
+    10 env steps (5 iterations, 4 per round) on the same random stream as checkpoints every
+    round, so every 4th fine checkpoint is the coarse one and the episode returns agree."""
+    env = envs.make("point_robot")
+    tasks = env.sample_tasks(jax.random.key(0), 2)
+    out = {}
+    for save_every in (10, 40):
+        cfg = SACConfig(total_steps=80, warmup_steps=20, save_every=save_every, hidden=16,
+                        batch_size=16, envs_per_task=2, updates_per_iteration=2)
+        assert checkpoint_layout(cfg, env.episode_len) == ((0, 4) if save_every == 10
+                                                           else (1, 1))
+        init, run_segments = make_sac(env, cfg)
+        carry = jax.vmap(init)(jax.random.split(jax.random.key(1), 2), tasks)
+        out[save_every] = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)(
+            carry, 80 // save_every)
+    fine, coarse = jax.tree.leaves(out[10][1])[0], jax.tree.leaves(out[40][1])[0]
+    assert fine.shape[:2] == (2, 8) and coarse.shape[:2] == (2, 2)
+    np.testing.assert_allclose(fine[:, 3::4], coarse, rtol=1e-6)
+    # The fine checkpoints inside a round differ from each other (updates between them).
+    assert not np.allclose(fine[:, 4], fine[:, 5])
+    np.testing.assert_allclose(out[10][2], out[40][2], rtol=1e-5)   # [task, 4 episodes]
+
+
+def test_checkpoint_interval_must_fit_the_rounds():
+    cfg = SACConfig(save_every=14, envs_per_task=2)
+    with pytest.raises(ValueError, match="divisor or multiple of the episode length"):
+        checkpoint_layout(cfg, 20)

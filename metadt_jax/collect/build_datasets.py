@@ -14,7 +14,7 @@ import numpy as np
 from envs.base import Env, TaskSplit
 from metadt_jax.checkpoint import remove, save_tree
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
-from metadt_jax.collect.sac import make_policy, make_sac
+from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
 from metadt_jax.resumable import LoopOptions, run_resumable
@@ -29,20 +29,25 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     sac = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
     checkpoints = jax.tree.map(lambda x: jnp.zeros((n_tasks, n_ckpt) + x.shape[1:], x.dtype),
                                sac.agent.actor)
-    episodes_per_ckpt = cfg.save_every // env.episode_len
-    returns = jnp.zeros((n_tasks, n_ckpt * episodes_per_ckpt))
-    run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)
-    write = jax.jit(lambda buf, new, at: jax.lax.dynamic_update_slice_in_dim(buf, new, at, 1))
+    returns = jnp.zeros((n_tasks, cfg.total_steps // env.episode_len))
+    # Each call runs whole episode rounds: a multiple of the checkpoints inside one round.
+    per_round = checkpoint_layout(cfg, env.episode_len).per_round
+    # Donated: the carry holds every task's replay buffer (4.7 GB for 50 Cheetah-Vel tasks at
+    # 500k steps), which is updated in place instead of copied at every call.
+    run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1, donate_argnums=0)
+    write = jax.jit(lambda buf, new, at: jax.lax.dynamic_update_slice_in_dim(buf, new, at, 1),
+                    donate_argnums=0)
 
     def advance(carry, done, n):
         sac, checkpoints, returns = carry
         sac, ckpt, ret = run(sac, n)
         checkpoints = jax.tree.map(lambda b, c: write(b, c, done), checkpoints, ckpt)
-        returns = write(returns, ret, done * episodes_per_ckpt)
+        returns = write(returns, ret, done * cfg.save_every // env.episode_len)
         return (sac, checkpoints, returns), {"episode_return": float(np.mean(np.asarray(ret)))}
 
     _, checkpoints, returns = run_resumable(
-        "sac", n_ckpt, max(1, n_ckpt // 10), (sac, checkpoints, returns), advance, opts,
+        "sac", n_ckpt, max(1, n_ckpt // 10 // per_round) * per_round,
+        (sac, checkpoints, returns), advance, opts,
         unit="checkpoints")
     return checkpoints, np.asarray(returns)
 
@@ -56,9 +61,10 @@ def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key) -> np.n
             -1).mean()
 
     def score_task(ckpts, task, key):
+        # Checkpoints in vmapped groups of 25: memory stays bounded with hundreds of them.
         n_ckpt = jax.tree.leaves(ckpts)[0].shape[0]
-        return jax.vmap(score_one, in_axes=(0, None, 0))(ckpts, task,
-                                                         jax.random.split(key, n_ckpt))
+        return jax.lax.map(lambda c: score_one(c[0], task, c[1]),
+                           (ckpts, jax.random.split(key, n_ckpt)), batch_size=25)
 
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     return np.asarray(jax.jit(jax.vmap(score_task))(checkpoints, tasks,

@@ -74,9 +74,32 @@ class Agent(NamedTuple):
     critic_opt: optax.OptState
 
 
+class CheckpointLayout(NamedTuple):
+    """Where actor checkpoints fall relative to the lock-step episode rounds (one round =
+    envs_per_task episodes = envs_per_task x horizon env steps of a task): either every
+    `rounds_per_checkpoint` whole rounds, or `per_round` times inside each round (when
+    save_every is shorter than a round, e.g. 2,000 steps with 50 envs of 200 steps)."""
+    rounds_per_checkpoint: int   # 0 when checkpoints fall inside rounds
+    per_round: int               # checkpoints per round (1 when rounds_per_checkpoint > 0)
+
+
+def checkpoint_layout(cfg: SACConfig, horizon: int) -> CheckpointLayout:
+    """Raises ValueError unless save_every is a multiple of envs_per_task whose iterations
+    (save_every / envs_per_task) divide, or are a multiple of, the horizon."""
+    iterations, rest = divmod(cfg.save_every, cfg.envs_per_task)
+    if rest == 0 and iterations % horizon == 0:
+        return CheckpointLayout(iterations // horizon, 1)
+    if rest == 0 and horizon % iterations == 0:
+        return CheckpointLayout(0, horizon // iterations)
+    raise ValueError(f"sac.save_every must be sac.envs_per_task ({cfg.envs_per_task}) x a "
+                     f"divisor or multiple of the episode length ({horizon}); got "
+                     f"{cfg.save_every}")
+
+
 def make_sac(env: Env, cfg: SACConfig):
     """(init(key, task) -> carry, run_segments(carry, n) -> (carry, actor checkpoints, returns)),
-    pure functions of one task; vmap both over tasks.
+    pure functions of one task; vmap both over tasks. `n` must be a multiple of
+    `checkpoint_layout(cfg, env.episode_len).per_round`.
 
     Each task runs `envs_per_task` envs in lock step (every benchmark has a fixed horizon, so
     their episodes start and end together and one reset per episode round suffices); after
@@ -117,7 +140,7 @@ def make_sac(env: Env, cfg: SACConfig):
                      actor_opt, critic_opt)
 
     n_envs, n_updates, horizon = cfg.envs_per_task, cfg.updates_per_iteration, env.episode_len
-    rounds_per_segment = cfg.save_every // (n_envs * horizon)
+    layout = checkpoint_layout(cfg, horizon)
 
     class Carry(NamedTuple):
         agent: Agent
@@ -166,24 +189,37 @@ def make_sac(env: Env, cfg: SACConfig):
         return (Carry(agent, buffer, task, step, key), next_states), next_states.reward
 
     def episode_round(carry: Carry, _):
-        """Reset the task's n_envs envs and run them for one (fixed-length) episode:
-        returns the carry and the n_envs episode returns."""
+        """Reset the task's n_envs envs and run them for one (fixed-length) episode, taking
+        `layout.per_round` actor snapshots at equal intervals inside it: returns the carry,
+        the snapshots ([per_round, ...]) and the n_envs episode returns."""
         key, k_reset = jax.random.split(carry.key)
         states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs),
                                                           carry.task)
-        (carry, _), rewards = jax.lax.scan(iteration, (carry._replace(key=key), states), None,
-                                           horizon)
-        return carry, rewards.sum(0)
 
-    def run_segments(carry: Carry, n_segments: int):
-        """n_segments x save_every env steps; returns the carry, the actor after each segment
-        ([n_segments, ...]) and the training episode returns
-        ([n_segments * save_every / horizon], in order)."""
-        def segment(carry, _):
-            carry, returns = jax.lax.scan(episode_round, carry, None, rounds_per_segment)
-            return carry, (carry.agent.actor, returns.reshape(-1))
+        def chunk(inner, _):
+            inner, rewards = jax.lax.scan(iteration, inner, None, horizon // layout.per_round)
+            return inner, (inner[0].agent.actor, rewards.sum(0))
 
-        carry, (checkpoints, returns) = jax.lax.scan(segment, carry, None, n_segments)
+        (carry, _), (actors, rewards) = jax.lax.scan(
+            chunk, (carry._replace(key=key), states), None, layout.per_round)
+        return carry, (actors, rewards.sum(0))
+
+    def run_segments(carry: Carry, n_checkpoints: int):
+        """n_checkpoints x save_every env steps (a multiple of `layout.per_round`); returns the
+        carry, the actor at each checkpoint ([n_checkpoints, ...]) and the training episode
+        returns ([n_checkpoints * save_every / horizon], in order)."""
+        if layout.rounds_per_checkpoint:
+            def segment(carry, _):
+                carry, (_, returns) = jax.lax.scan(episode_round, carry, None,
+                                                   layout.rounds_per_checkpoint)
+                return carry, (carry.agent.actor, returns.reshape(-1))
+
+            carry, (checkpoints, returns) = jax.lax.scan(segment, carry, None, n_checkpoints)
+        else:
+            carry, (actors, returns) = jax.lax.scan(episode_round, carry, None,
+                                                    n_checkpoints // layout.per_round)
+            checkpoints = jax.tree.map(lambda x: x.reshape((n_checkpoints,) + x.shape[2:]),
+                                       actors)
         return carry, checkpoints, returns.reshape(-1)
 
     return init, run_segments
