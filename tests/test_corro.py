@@ -17,6 +17,7 @@ from metadt_jax.baselines.td_agent import (TDBatch, critic_loss, make_td3bc, mas
                                            td3bc_target, transition_stats)
 from metadt_jax.config import resolve
 from metadt_jax.errors import ConfigError
+from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Smaller SAC data than the smoke preset's (the baselines' stages are what these tests are for).
@@ -124,15 +125,8 @@ def test_masked_mean_of_an_empty_context_is_zero():
     np.testing.assert_allclose(masked_mean(e, jnp.zeros(3, bool)), [0.0, 0.0])
 
 
-def _tiny_data(n_tasks=3, n_episodes=2, T=5):
-    r = np.random.default_rng(0)
-    return {"observations": jnp.asarray(r.normal(size=(n_tasks, n_episodes, T, 2)), jnp.float32),
-            "actions": jnp.asarray(r.uniform(-0.1, 0.1, (n_tasks, n_episodes, T, 2)),
-                                   jnp.float32),
-            "rewards": jnp.asarray(-r.uniform(size=(n_tasks, n_episodes, T)), jnp.float32),
-            "next_observations": jnp.asarray(r.normal(size=(n_tasks, n_episodes, T, 2)),
-                                             jnp.float32),
-            "terminals": jnp.zeros((n_tasks, n_episodes, T), bool)}
+def _tiny_data():
+    return tiny_td_data(n_tasks=3)
 
 
 def test_every_stage_trains():

@@ -16,6 +16,7 @@ from metadt_jax.baselines import csro
 from metadt_jax.baselines.networks import Actor
 from metadt_jax.baselines.td_agent import TDPolicy, make_td_evaluator, transition_stats
 from metadt_jax.config import resolve
+from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Smaller SAC data than the smoke preset's (the baselines' stages are what these tests are for).
@@ -64,15 +65,8 @@ def test_distance_metric_loss_by_hand():
     np.testing.assert_allclose(float(csro.distance_metric_loss(z, eps)), pos + neg, rtol=1e-6)
 
 
-def _tiny_data(n_tasks=4, n_episodes=2, T=5):
-    r = np.random.default_rng(0)
-    return {"observations": jnp.asarray(r.normal(size=(n_tasks, n_episodes, T, 2)), jnp.float32),
-            "actions": jnp.asarray(r.uniform(-0.1, 0.1, (n_tasks, n_episodes, T, 2)),
-                                   jnp.float32),
-            "rewards": jnp.asarray(-r.uniform(size=(n_tasks, n_episodes, T)), jnp.float32),
-            "next_observations": jnp.asarray(r.normal(size=(n_tasks, n_episodes, T, 2)),
-                                             jnp.float32),
-            "terminals": jnp.zeros((n_tasks, n_episodes, T), bool)}
+def _tiny_data():
+    return tiny_td_data(n_tasks=4)
 
 
 def test_training_steps_and_no_actor_critic_gradient_into_the_encoder():

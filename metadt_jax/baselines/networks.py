@@ -5,17 +5,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-
-class MLP(nn.Module):
-    hidden: int
-    layers: int
-    out: int
-
-    @nn.compact
-    def __call__(self, x):
-        for _ in range(self.layers):
-            x = nn.relu(nn.Dense(self.hidden)(x))
-        return nn.Dense(self.out)(x)
+from metadt_jax.models.world_model import MLP   # the world model's decoder MLP, reused
 
 
 class TransitionEncoder(nn.Module):
