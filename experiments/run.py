@@ -58,6 +58,20 @@ class UsageError(Exception):
     pass
 
 
+def error_exit(err: BaseException, interrupted: str = "interrupted") -> int:
+    """A CLI failure as one `error:` line on stderr and its exit code (130 for Ctrl-C, else 2);
+    a bug (an error with no user-facing line) is re-raised with its traceback."""
+    from metadt_jax.errors import error_line
+    if isinstance(err, KeyboardInterrupt):
+        line, code = interrupted, 130
+    else:
+        line, code = (str(err) if isinstance(err, UsageError) else error_line(err)), 2
+    if line is None:
+        raise err
+    print(f"error: {line}", file=sys.stderr)
+    return code
+
+
 def _int(name: str, text: str) -> int:
     try:
         return int(text)
@@ -85,7 +99,6 @@ def main(argv=None) -> int:
     # argparse's own usage errors already print one line and exit 2.
     args = parser.parse_args(argv)
     from metadt_jax.config import resolve
-    from metadt_jax.errors import error_line
     try:
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
         devices = _int("devices", args.devices)
@@ -107,18 +120,8 @@ def main(argv=None) -> int:
         from metadt_jax.pipeline import run
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
                       checkpoint_every_s=checkpoint_every, devices=devices)
-    except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as err:
-        line = error_line(err)
-        if line is None:
-            raise
-        print(f"error: {line}", file=sys.stderr)
-        return 2
+    except (Exception, KeyboardInterrupt) as err:
+        return error_exit(err)
     se = f" ± {results['test_return_se']:.2f}" if len(results["seeds"]) > 1 else ""
     print(f"{cfg.env} {cfg.dataset} {cfg.algo} {cfg.mode}: test return "
           f"{results['test_return_mean']:.2f}{se} (train tasks {results['train_return_mean']:.2f})"

@@ -101,8 +101,7 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint-every", type=float, default=30.0)
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
-    from experiments.run import UsageError, parse_overrides
-    from metadt_jax.errors import error_line
+    from experiments.run import error_exit, parse_overrides
     from metadt_jax.io import write_json
     try:
         if args.study:
@@ -128,18 +127,8 @@ def main(argv=None) -> int:
             "argv": sys.argv[1:] if argv is None else list(argv),
             "cells": [{"name": c.name(), "path": os.path.relpath(c.path(args.out), args.out),
                        "state": states[c.name()]} for c, _ in cells]})
-    except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted; rerun the same command to continue", file=sys.stderr)
-        return 130
-    except Exception as err:
-        line = error_line(err)
-        if line is None:
-            raise
-        print(f"error: {line}", file=sys.stderr)
-        return 2
+    except (Exception, KeyboardInterrupt) as err:
+        return error_exit(err, "interrupted; rerun the same command to continue")
     print(f"[sweep] {len(cells)} cells done; report: python -m experiments.report {args.out}")
     return 0
 
