@@ -15,6 +15,7 @@ from typing import Any, Dict, Optional
 from envs.registry import Registry, UnknownNameError
 from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_ALGOS,
                                          resolve_stages, validate_stages)
+from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
 
 
@@ -307,8 +308,8 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     ENVS.check(env)
     PRESETS.check(preset)
     check_algo(algo)
-    _check_choice("mode", mode, MODES)
-    _check_choice("dataset", dataset, DATASETS)
+    check_choice("mode", mode, MODES)
+    check_choice("dataset", dataset, DATASETS)
     if env not in _ENV_PRESETS:
         raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
                           f"{', '.join(sorted(_ENV_PRESETS))}")
@@ -337,21 +338,11 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     return cfg
 
 
-def _check_choice(field: str, value: Any, accepted) -> None:
-    if value not in accepted:
-        raise ConfigError(f"{field} must be one of {', '.join(map(str, accepted))}; got {value!r}")
-
-
-def _check(cond: bool, field: str, accepted: str, value: Any) -> None:
-    if not cond:
-        raise ConfigError(f"{field} must be {accepted}; got {value!r}")
-
-
 def validate(cfg: RunConfig) -> None:
     s, d, w, m, e = cfg.sac, cfg.data, cfg.world_model, cfg.meta_dt, cfg.eval
-    _check(cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
-    _check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
-    for name, value in (("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
+    check(cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
+    check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
+    check_positive_ints(("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
                         ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
                         ("sac.envs_per_task", s.envs_per_task),
                         ("sac.updates_per_iteration", s.updates_per_iteration),
@@ -368,12 +359,11 @@ def validate(cfg: RunConfig) -> None:
                         ("meta_dt.demo_trajectories", m.demo_trajectories),
                         ("eval.zero_shot_episodes", e.zero_shot_episodes),
                         ("eval.few_shot_episodes", e.few_shot_episodes),
-                        ("eval.train_tasks_evaluated", e.train_tasks_evaluated)):
-        _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
-    _check(0 <= s.warmup_steps < s.total_steps, "sac.warmup_steps",
-           "in [0, sac.total_steps)", s.warmup_steps)
-    _check(s.total_steps % s.save_every == 0, "sac.total_steps",
-           "a multiple of sac.save_every", s.total_steps)
+                        ("eval.train_tasks_evaluated", e.train_tasks_evaluated))
+    check(0 <= s.warmup_steps < s.total_steps, "sac.warmup_steps",
+          "in [0, sac.total_steps)", s.warmup_steps)
+    check(s.total_steps % s.save_every == 0, "sac.total_steps",
+          "a multiple of sac.save_every", s.total_steps)
     from envs import ENVS
     from metadt_jax.collect.sac import checkpoint_layout
     horizon = ENVS.get(cfg.env).episode_len
@@ -382,49 +372,48 @@ def validate(cfg: RunConfig) -> None:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     round_steps = s.envs_per_task * horizon
-    _check(s.total_steps % round_steps == 0, "sac.total_steps",
-           f"a multiple of sac.envs_per_task x the episode length (= {round_steps})",
-           s.total_steps)
-    _check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
-           "0 < low <= high < 1", (d.medium_low, d.medium_high))
-    _check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
-           d.mixed_expert_fraction)
-    _check(w.context_horizon >= 1, "world_model.context_horizon (h)", "an integer >= 1",
-           w.context_horizon)
-    _check(w.steps % w.valid_every == 0, "world_model.steps",
-           "a multiple of world_model.valid_every", w.steps)
-    _check(0 < w.valid_fraction < 1, "world_model.valid_fraction", "in (0, 1)", w.valid_fraction)
-    _check(m.seq_len >= 1, "meta_dt.seq_len (K)", "an integer >= 1", m.seq_len)
-    _check(1 <= m.prompt_len <= m.seq_len, "meta_dt.prompt_len (k)",
-           "an integer in [1, K]", m.prompt_len)
-    _check(m.d_model % m.n_heads == 0, "meta_dt.n_heads", "a divisor of d_model", m.n_heads)
-    _check(0 <= m.dropout < 1, "meta_dt.dropout", "in [0, 1)", m.dropout)
-    _check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)
-    _check(m.steps % m.log_every == 0, "meta_dt.steps", "a multiple of meta_dt.log_every",
-           m.steps)
+    check(s.total_steps % round_steps == 0, "sac.total_steps",
+          f"a multiple of sac.envs_per_task x the episode length (= {round_steps})",
+          s.total_steps)
+    check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
+          "0 < low <= high < 1", (d.medium_low, d.medium_high))
+    check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
+          d.mixed_expert_fraction)
+    check(w.context_horizon >= 1, "world_model.context_horizon (h)", "an integer >= 1",
+          w.context_horizon)
+    check(w.steps % w.valid_every == 0, "world_model.steps",
+          "a multiple of world_model.valid_every", w.steps)
+    check(0 < w.valid_fraction < 1, "world_model.valid_fraction", "in (0, 1)", w.valid_fraction)
+    check(m.seq_len >= 1, "meta_dt.seq_len (K)", "an integer >= 1", m.seq_len)
+    check(1 <= m.prompt_len <= m.seq_len, "meta_dt.prompt_len (k)",
+          "an integer in [1, K]", m.prompt_len)
+    check(m.d_model % m.n_heads == 0, "meta_dt.n_heads", "a divisor of d_model", m.n_heads)
+    check(0 <= m.dropout < 1, "meta_dt.dropout", "in [0, 1)", m.dropout)
+    check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)
+    check(m.steps % m.log_every == 0, "meta_dt.steps", "a multiple of meta_dt.log_every",
+          m.steps)
     if cfg.td is not None:
         validate_stages(cfg)   # TD baselines: their own steps bound eval.eval_every
     else:
-        _check(e.eval_every >= 0 and (e.eval_every == 0 or (e.eval_every % m.log_every == 0 and
-                                                            m.steps % e.eval_every == 0)),
-               "eval.eval_every", "0 or a multiple of meta_dt.log_every dividing meta_dt.steps",
-               e.eval_every)
-    _check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
-    _check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
-           m.no_prompt_steps)
+        check(e.eval_every >= 0 and (e.eval_every == 0 or (e.eval_every % m.log_every == 0 and
+              m.steps % e.eval_every == 0)),
+              "eval.eval_every", "0 or a multiple of meta_dt.log_every dividing meta_dt.steps",
+              e.eval_every)
+    check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
+    check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
+          m.no_prompt_steps)
     n_train = ENVS.get(cfg.env).n_train_tasks
-    _check(0 <= cfg.split.train_tasks <= n_train, "split.train_tasks",
-           f"in [0, {n_train}] (0 = all training tasks)", cfg.split.train_tasks)
-    for lr_name, lr in (("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr)):
-        _check(lr > 0, lr_name, "> 0", lr)
-    _check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
-    _check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
-    _check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])
-    _check_choice("meta_dt.prompt_source", m.prompt_source, CHOICES["prompt_source"])
-    _check_choice("meta_dt.return_token", m.return_token, CHOICES["return_token"])
-    _check_choice("meta_dt.compute_dtype", m.compute_dtype, CHOICES["compute_dtype"])
-    _check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
-    _check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
+    check(0 <= cfg.split.train_tasks <= n_train, "split.train_tasks",
+          f"in [0, {n_train}] (0 = all training tasks)", cfg.split.train_tasks)
+    check_positive(("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr))
+    check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
+    check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
+    check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])
+    check_choice("meta_dt.prompt_source", m.prompt_source, CHOICES["prompt_source"])
+    check_choice("meta_dt.return_token", m.return_token, CHOICES["return_token"])
+    check_choice("meta_dt.compute_dtype", m.compute_dtype, CHOICES["compute_dtype"])
+    check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
+    check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
 
 
 def stage_hash(*parts: Any) -> str:

@@ -11,7 +11,6 @@ from metadt_jax.evaluate import PolicyParams, make_evaluator, needs_expert_demos
 from metadt_jax.prompt import select_prompt_start
 from metadt_jax.train.meta_dt import (DTData, dummy_inputs, make_meta_dt_train,
                                       make_transformer, return_shape)
-from metadt_jax.train.world_model import make_world_model
 
 
 def test_reward_histograms_by_hand():
@@ -78,7 +77,6 @@ def test_wo_com_picks_windows_other_than_the_argmax():
 def evaluators():
     env = envs.make("point_robot")
     wm_cfg = WorldModelConfig(gru_hidden=8, decoder_hidden=8)
-    wm = make_world_model(wm_cfg, env.obs_dim)
     out = {}
     for algo in ("prompt_dt", "generalized_dt"):
         cfg = _tiny(algo)

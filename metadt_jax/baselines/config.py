@@ -14,6 +14,7 @@ import dataclasses
 from typing import Any, Dict
 
 from envs.registry import Registry
+from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
 
 
@@ -169,39 +170,32 @@ def resolve_stages(env: str, preset: str, algo: str,
     return {"td": stages["td"], algo: stages[algo]}
 
 
-def _check(cond: bool, field: str, accepted: str, value: Any) -> None:
-    if not cond:
-        raise ConfigError(f"{field} must be {accepted}; got {value!r}")
-
-
 def validate_stages(cfg) -> None:
     """Value ranges of a TD algorithm's stages (cfg: RunConfig with td and its encoder)."""
     t = cfg.td
-    for name, value in (("td.hidden", t.hidden), ("td.layers", t.layers),
+    check_positive_ints(("td.hidden", t.hidden), ("td.layers", t.layers),
                         ("td.batch_size", t.batch_size), ("td.meta_batch", t.meta_batch),
                         ("td.context_size", t.context_size), ("td.steps", t.steps),
-                        ("td.policy_freq", t.policy_freq), ("td.log_every", t.log_every)):
-        _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
-    _check(t.batch_size % t.meta_batch == 0, "td.batch_size", "a multiple of td.meta_batch",
-           t.batch_size)
-    _check(t.log_every % t.policy_freq == 0, "td.log_every", "a multiple of td.policy_freq",
-           t.log_every)
-    _check(t.steps % t.log_every == 0, "td.steps", "a multiple of td.log_every", t.steps)
-    _check(isinstance(t.context_horizon, int) and t.context_horizon >= 0, "td.context_horizon",
-           "an integer >= 0 (0 = the whole episode so far)", t.context_horizon)
-    for name, value in (("td.actor_lr", t.actor_lr), ("td.critic_lr", t.critic_lr),
-                        ("td.alpha", t.alpha)):
-        _check(value > 0, name, "> 0", value)
-    _check(0 <= t.gamma < 1, "td.gamma", "in [0, 1)", t.gamma)
-    _check(0 < t.tau <= 1, "td.tau", "in (0, 1]", t.tau)
-    _check(t.policy_noise >= 0 and t.noise_clip >= 0, "td.policy_noise/noise_clip", ">= 0",
-           (t.policy_noise, t.noise_clip))
+                        ("td.policy_freq", t.policy_freq), ("td.log_every", t.log_every))
+    check(t.batch_size % t.meta_batch == 0, "td.batch_size", "a multiple of td.meta_batch",
+          t.batch_size)
+    check(t.log_every % t.policy_freq == 0, "td.log_every", "a multiple of td.policy_freq",
+          t.log_every)
+    check(t.steps % t.log_every == 0, "td.steps", "a multiple of td.log_every", t.steps)
+    check(isinstance(t.context_horizon, int) and t.context_horizon >= 0, "td.context_horizon",
+          "an integer >= 0 (0 = the whole episode so far)", t.context_horizon)
+    check_positive(("td.actor_lr", t.actor_lr), ("td.critic_lr", t.critic_lr),
+                   ("td.alpha", t.alpha))
+    check(0 <= t.gamma < 1, "td.gamma", "in [0, 1)", t.gamma)
+    check(0 < t.tau <= 1, "td.tau", "in (0, 1]", t.tau)
+    check(t.policy_noise >= 0 and t.noise_clip >= 0, "td.policy_noise/noise_clip", ">= 0",
+          (t.policy_noise, t.noise_clip))
     e = cfg.eval.eval_every
-    _check(e >= 0 and (e == 0 or (e % t.log_every == 0 and t.steps % e == 0)),
-           "eval.eval_every", "0 or a multiple of td.log_every dividing td.steps", e)
+    check(e >= 0 and (e == 0 or (e % t.log_every == 0 and t.steps % e == 0)),
+          "eval.eval_every", "0 or a multiple of td.log_every dividing td.steps", e)
     if cfg.algo == "corro":
         c = cfg.corro
-        for name, value in (("corro.latent_dim", c.latent_dim), ("corro.hidden", c.hidden),
+        check_positive_ints(("corro.latent_dim", c.latent_dim), ("corro.hidden", c.hidden),
                             ("corro.layers", c.layers), ("corro.batch_size", c.batch_size),
                             ("corro.negatives", c.negatives), ("corro.steps", c.steps),
                             ("corro.log_every", c.log_every),
@@ -209,33 +203,24 @@ def validate_stages(cfg) -> None:
                             ("corro.model_hidden", c.model_hidden),
                             ("corro.model_layers", c.model_layers),
                             ("corro.model_batch_size", c.model_batch_size),
-                            ("corro.model_steps", c.model_steps)):
-            _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
-        for name, value in (("corro.lr", c.lr), ("corro.model_lr", c.model_lr),
-                            ("corro.temperature", c.temperature)):
-            _check(value > 0, name, "> 0", value)
-        _check(c.reward_noise_std >= 0 and c.state_noise_std >= 0,
-               "corro.reward_noise_std/state_noise_std", ">= 0",
-               (c.reward_noise_std, c.state_noise_std))
-        _check(c.negative_source != "noise" or c.reward_noise_std + c.state_noise_std > 0,
-               "corro.reward_noise_std + state_noise_std", "> 0 with negative_source=noise",
-               (c.reward_noise_std, c.state_noise_std))
-        _check(c.model_beta >= 0, "corro.model_beta", ">= 0", c.model_beta)
-        _choice("corro.negative_source", c.negative_source, CHOICES["negative_source"])
-        _choice("corro.exploration", c.exploration, CHOICES["exploration"])
+                            ("corro.model_steps", c.model_steps))
+        check_positive(("corro.lr", c.lr), ("corro.model_lr", c.model_lr),
+                       ("corro.temperature", c.temperature))
+        check(c.reward_noise_std >= 0 and c.state_noise_std >= 0,
+              "corro.reward_noise_std/state_noise_std", ">= 0",
+              (c.reward_noise_std, c.state_noise_std))
+        check(c.negative_source != "noise" or c.reward_noise_std + c.state_noise_std > 0,
+              "corro.reward_noise_std + state_noise_std", "> 0 with negative_source=noise",
+              (c.reward_noise_std, c.state_noise_std))
+        check(c.model_beta >= 0, "corro.model_beta", ">= 0", c.model_beta)
+        check_choice("corro.negative_source", c.negative_source, CHOICES["negative_source"])
+        check_choice("corro.exploration", c.exploration, CHOICES["exploration"])
     else:
         c = cfg.csro
-        for name, value in (("csro.latent_dim", c.latent_dim), ("csro.hidden", c.hidden),
+        check_positive_ints(("csro.latent_dim", c.latent_dim), ("csro.hidden", c.hidden),
                             ("csro.layers", c.layers), ("csro.club_hidden", c.club_hidden),
-                            ("csro.club_layers", c.club_layers)):
-            _check(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
-        for name, value in (("csro.lr", c.lr), ("csro.club_lr", c.club_lr)):
-            _check(value > 0, name, "> 0", value)
-        _check(c.dml_weight >= 0 and c.club_weight >= 0, "csro.dml_weight/club_weight", ">= 0",
-               (c.dml_weight, c.club_weight))
-        _choice("csro.exploration", c.exploration, CHOICES["exploration"])
-
-
-def _choice(field: str, value: Any, accepted) -> None:
-    if value not in accepted:
-        raise ConfigError(f"{field} must be one of {', '.join(accepted)}; got {value!r}")
+                            ("csro.club_layers", c.club_layers))
+        check_positive(("csro.lr", c.lr), ("csro.club_lr", c.club_lr))
+        check(c.dml_weight >= 0 and c.club_weight >= 0, "csro.dml_weight/club_weight", ">= 0",
+              (c.dml_weight, c.club_weight))
+        check_choice("csro.exploration", c.exploration, CHOICES["exploration"])
