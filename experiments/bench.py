@@ -27,6 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
+                                   positive_int, positive_int_list)
+
 OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
 
 
@@ -233,25 +236,37 @@ def bench_pipeline(env: str, n_seeds: int) -> list:
     return rows
 
 
+def bench_list(text: str) -> tuple:
+    return choice_list(text, ("envs", "train", "eval"), "bench")
+
+
+def dtype_list(text: str) -> tuple:
+    from metadt_jax.config import CHOICES
+    return choice_list(text, CHOICES["compute_dtype"], "dtype")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--what", default="train,eval", help="any of envs, train, eval")
-    p.add_argument("--envs", default="cheetah_vel,cheetah_dir,ant_dir,hopper_param,walker_param")
-    p.add_argument("--batches", default="1024,8192")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--dtypes", default="float32,bfloat16",
+    p.add_argument("--what", default=("train", "eval"), type=bench_list,
+                   help="any of envs, train, eval, comma-separated")
+    p.add_argument("--envs", default=PAPER_MJX_ENVS, type=mjx_env_list)
+    p.add_argument("--batches", default=(1024, 8192), type=positive_int_list)
+    p.add_argument("--seeds", type=positive_int, default=5)
+    p.add_argument("--steps", type=positive_int, default=500)
+    p.add_argument("--dtypes", default=("float32", "bfloat16"), type=dtype_list,
                    help="Meta-DT compute dtypes to time (train)")
-    p.add_argument("--pipeline", default=None, metavar="ENV")
+    p.add_argument("--pipeline", default=None, metavar="ENV", type=env_name)
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
     args = p.parse_args(argv)
-    what = set(args.what.split(",")) - {""}
-    unknown = what - {"envs", "train", "eval"}
-    if unknown or args.seeds < 1 or args.steps < 1:
-        print(f"error: --what takes envs, train, eval (got {sorted(unknown)}); --seeds and "
-              "--steps must be >= 1", file=sys.stderr)
-        return 2
+    what = set(args.what)
+    if args.pipeline:
+        from experiments.run import error_exit
+        from metadt_jax.config import resolve
+        try:
+            resolve(args.pipeline, "paper", num_seeds=args.seeds)
+        except Exception as err:            # an env without presets: one line, exit 2
+            return error_exit(err)
     rows = []
 
     def emit(new_rows):
@@ -266,11 +281,11 @@ def main(argv=None) -> int:
 
     if "envs" in what:
         from experiments.bench_envs import bench_env
-        for name in args.envs.split(","):
-            for batch in (int(b) for b in args.batches.split(",")):
+        for name in args.envs:
+            for batch in args.batches:
                 emit([bench_env(name, batch, 50, 3)])
     if "train" in what:
-        emit(bench_train(args.seeds, args.steps, tuple(args.dtypes.split(","))))
+        emit(bench_train(args.seeds, args.steps, args.dtypes))
     if "eval" in what:
         emit(bench_eval(args.seeds))
     if args.pipeline:

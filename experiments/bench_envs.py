@@ -17,6 +17,9 @@ import time
 
 import jax
 
+from envs.mjx_locomotion import PHYSICS
+from experiments.cli_types import PAPER_MJX_ENVS, mjx_env_list, positive_int, positive_int_list
+
 
 def _time(fn, *args, repeats: int) -> float:
     jax.block_until_ready(fn(*args))           # compile and warm up
@@ -63,26 +66,16 @@ def bench_env(name: str, batch: int, steps: int, repeats: int, physics: str = "f
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_envs", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", default="cheetah_vel,cheetah_dir,ant_dir,hopper_param,walker_param")
-    p.add_argument("--batches", default="1024,8192")
-    p.add_argument("--steps", type=int, default=50)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--physics", default="fast", help="fast (default) or exact (README)")
+    p.add_argument("--envs", default=PAPER_MJX_ENVS, type=mjx_env_list)
+    p.add_argument("--batches", default=(1024, 8192), type=positive_int_list)
+    p.add_argument("--steps", type=positive_int, default=50)
+    p.add_argument("--repeats", type=positive_int, default=3)
+    p.add_argument("--physics", default="fast", choices=PHYSICS,
+                   help="fast (default) or exact (README)")
     args = p.parse_args(argv)
-    from envs import ENVS, UnknownNameError
-    try:
-        names = [ENVS.check(n) for n in args.envs.split(",")]
-        batches = [int(b) for b in args.batches.split(",")]
-        from envs.mjx_locomotion import PHYSICS
-        if args.physics not in PHYSICS:
-            raise ValueError(f"--physics must be one of {', '.join(PHYSICS)}; got "
-                             f"{args.physics!r}")
-    except (UnknownNameError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     rows = []
-    for name in names:
-        for batch in batches:
+    for name in args.envs:
+        for batch in args.batches:
             row = bench_env(name, batch, args.steps, args.repeats, args.physics)
             print(json.dumps(row), flush=True)
             rows.append(row)

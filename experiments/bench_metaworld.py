@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.cli_types import positive_int, positive_int_list
+
 
 def bench(name: str, batch: int, steps: int, workers: int) -> dict:
     import envs
@@ -68,17 +70,13 @@ def bench(name: str, batch: int, steps: int, workers: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_metaworld", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="reach")
-    p.add_argument("--batches", default="20,100")
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--env", default="reach", choices=("reach", "sweep", "door_lock"))
+    p.add_argument("--batches", default=(20, 100), type=positive_int_list)
+    p.add_argument("--steps", type=positive_int, default=100)
+    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1)
     args = p.parse_args(argv)
-    if args.env not in ("reach", "sweep", "door_lock") or args.steps < 1 or args.workers < 1:
-        print("error: --env must be reach, sweep or door_lock; --steps and --workers >= 1",
-              file=sys.stderr)
-        return 2
     rows = []
-    for batch in (int(b) for b in args.batches.split(",")):
+    for batch in args.batches:
         row = bench(args.env, batch, args.steps, args.workers)
         print(json.dumps(row), flush=True)
         rows.append(row)

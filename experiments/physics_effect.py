@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.cli_types import PAPER_MJX_ENVS, mjx_env_list, positive_int
+
 
 def episode_returns(name: str, physics: str, n: int, policy: str):
     import envs
@@ -47,15 +49,12 @@ def episode_returns(name: str, physics: str, n: int, policy: str):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.physics_effect", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", default="cheetah_vel,cheetah_dir,ant_dir,hopper_param,walker_param")
-    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--envs", default=PAPER_MJX_ENVS, type=mjx_env_list)
+    p.add_argument("--episodes", type=positive_int, default=8)
     p.add_argument("--policy", default="sine", choices=("random", "sine"))
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        print("error: --episodes must be >= 1", file=sys.stderr)
-        return 2
     rows = []
-    for name in args.envs.split(","):
+    for name in args.envs:
         fast, x_fast = episode_returns(name, "fast", args.episodes, args.policy)
         exact, x_exact = episode_returns(name, "exact", args.episodes, args.policy)
         row = {"env": name, "policy": args.policy, "episodes": args.episodes,
