@@ -185,7 +185,9 @@ def check_algo(algo: str) -> str:
     return algo
 
 # Presets: per env, stage -> field overrides. "paper" follows the paper's Tables 4 and 6; the
-# default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds.
+# default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds. A key
+# "stage@dataset" holds values for one dataset type only (Table 6 trains Meta-DT longer, and
+# on Cheetah-Dir with another learning rate, on the Expert and Mixed data).
 PRESETS = Registry("preset")
 _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
     "point_robot": {
@@ -193,6 +195,8 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
             "sac": dict(total_steps=2000, warmup_steps=100, save_every=40),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=8, prompt_len=3, lr=1e-4, steps=100000),
+            "meta_dt@expert": dict(steps=300000),
+            "meta_dt@mixed": dict(steps=300000),
         },
         "default": {
             "sac": dict(total_steps=2000, warmup_steps=100, save_every=40, hidden=64,
@@ -227,9 +231,12 @@ _SMOKE_LEARNERS = {
 }
 
 
-def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict[str, dict]]:
-    """MuJoCo envs: paper = Tables 4 and 6 (Medium); default = a few CPU minutes (weak data,
-    for trying the pipeline); smoke = seconds plus MJX compile time."""
+def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
+                    other_dt_steps: int) -> Dict[str, Dict[str, dict]]:
+    """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
+    and Mixed); default = a few CPU minutes (weak data, for trying the pipeline); smoke =
+    seconds plus MJX compile time."""
+    other_data = dict(lr=other_lr, steps=other_dt_steps)
     return {
         "paper": {
             # Table 4's steps and warm-up per task; 50 envs per task in lock step with 25
@@ -240,6 +247,8 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
                         envs_per_task=50, updates_per_iteration=25),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps),
+            "meta_dt@expert": other_data,
+            "meta_dt@mixed": other_data,
         },
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
@@ -258,11 +267,14 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int) -> Dict[str, Dict
     }
 
 
-# (SAC warm-up steps, Meta-DT learning rate, Meta-DT steps): paper Tables 4 and 6, Medium.
-for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000), "cheetah_dir": (10000, 6e-6, 100000),
-                    "ant_dir": (2000, 5e-5, 500000), "ant_dir_ood": (2000, 5e-5, 500000),
-                    "hopper_param": (10000, 5e-5, 100000),
-                    "walker_param": (2000, 5e-5, 100000)}.items():
+# (SAC warm-up steps, Meta-DT learning rate and steps on Medium, the same on Expert and
+# Mixed): paper Tables 4 and 6.
+for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
+                    "cheetah_dir": (10000, 6e-6, 100000, 5e-5, 300000),
+                    "ant_dir": (2000, 5e-5, 500000, 5e-5, 500000),
+                    "ant_dir_ood": (2000, 5e-5, 500000, 5e-5, 500000),
+                    "hopper_param": (10000, 5e-5, 100000, 5e-5, 100000),
+                    "walker_param": (2000, 5e-5, 100000, 5e-5, 100000)}.items():
     _ENV_PRESETS[_env] = _mujoco_presets(*_args)
 
 
@@ -313,7 +325,12 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     if env not in _ENV_PRESETS:
         raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
                           f"{', '.join(sorted(_ENV_PRESETS))}")
-    stage_overrides = {k: dict(v) for k, v in _ENV_PRESETS[env][preset].items()}
+    preset_stages = _ENV_PRESETS[env][preset]
+    stage_overrides = {k: dict(v) for k, v in preset_stages.items() if "@" not in k}
+    for stage, fields in preset_stages.items():         # "stage@dataset": this dataset only
+        name, _, only_for = stage.partition("@")
+        if only_for == dataset:
+            stage_overrides.setdefault(name, {}).update(fields)
     for stage, fields in (overrides or {}).items():
         stage_overrides.setdefault(stage, {}).update(fields)
     baseline_stages = resolve_stages(env, preset, algo, stage_overrides)

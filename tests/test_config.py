@@ -30,6 +30,22 @@ def test_paper_presets_follow_tables_4_and_6():
             (20, 5, lr, 500000)
 
 
+def test_paper_presets_for_expert_and_mixed_follow_table_6():
+    # Table 6, Expert and Mixed blocks: Meta-DT (lr, steps); Medium values in brackets differ
+    # on Point-Robot (100k), Cheetah-Vel (100k) and Cheetah-Dir (6e-6, 100k).
+    for env, lr, steps in (("point_robot", 1e-4, 300000), ("cheetah_vel", 5e-5, 200000),
+                           ("cheetah_dir", 5e-5, 300000), ("ant_dir", 5e-5, 500000),
+                           ("hopper_param", 5e-5, 100000), ("walker_param", 5e-5, 100000)):
+        for dataset in ("expert", "mixed"):
+            c = resolve(env, "paper", dataset=dataset)
+            assert (c.meta_dt.lr, c.meta_dt.steps) == (lr, steps), (env, dataset)
+    # The user's --set still wins, and the default preset has no per-dataset values.
+    c = resolve("cheetah_dir", "paper", dataset="expert", overrides={"meta_dt": {"steps": 7000}})
+    assert (c.meta_dt.lr, c.meta_dt.steps) == (5e-5, 7000)
+    assert resolve("cheetah_dir", "default", dataset="expert").meta_dt == \
+        resolve("cheetah_dir", "default", dataset="medium").meta_dt
+
+
 def test_algorithms_are_configs_of_one_backbone():
     base = resolve("point_robot", "smoke").meta_dt
     dt = resolve("point_robot", "smoke", algo="dt").meta_dt

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax.collect.build_datasets import select_medium
+from metadt_jax.collect.build_datasets import mix_episodes, select_medium
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig
@@ -17,6 +17,27 @@ def test_select_medium_by_hand():
     ids, normalised = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2)
     np.testing.assert_allclose(normalised[0], [0.0, 0.4, 0.45, 0.7, 1.0])
     assert ids.tolist() == [1, 1]    # 0.4 is nearest 5/12 in range; task 1 falls back to 0.1
+
+
+def test_mixed_holds_the_expert_fraction_in_a_shuffled_order():
+    # Medium episodes carry 0, expert episodes 1; each episode's value also encodes its own
+    # index (value + index / 100) so the test sees which episodes were taken.
+    n_tasks, n_eps, T = 4, 20, 3
+    idx = np.arange(n_eps)[None, :, None] / 100
+    medium = {"rewards": np.zeros((n_tasks, n_eps, T)) + idx}
+    expert = {"rewards": np.ones((n_tasks, n_eps, T)) + idx}
+    mixed = mix_episodes(medium, expert, 0.3, seed=0)["rewards"]
+    assert mixed.shape == (n_tasks, n_eps, T)
+    kind = np.floor(mixed[:, :, 0])                        # 1 = expert
+    assert (kind.sum(1) == 6).all()                        # round(0.3 x 20) per task
+    taken = np.round((mixed[:, :, 0] - kind) * 100).astype(int)
+    for i in range(n_tasks):                               # medium 0..13 and expert 0..5
+        assert sorted(taken[i][kind[i] == 0]) == list(range(14))
+        assert sorted(taken[i][kind[i] == 1]) == list(range(6))
+    assert (mixed == mixed[:, :, :1]).all()                # whole episodes move together
+    assert kind[:, :14].sum() > 0                          # experts not all at the end
+    assert len({tuple(k) for k in kind}) > 1               # an order per task
+    np.testing.assert_array_equal(mixed, mix_episodes(medium, expert, 0.3, seed=0)["rewards"])
 
 
 def test_sac_vmapped_over_tasks_runs_and_checkpoints():

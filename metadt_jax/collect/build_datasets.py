@@ -90,6 +90,22 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
     return np.argmin(np.where(in_range, distance, distance + 1e6), 1), normalised
 
 
+def mix_episodes(medium, expert, expert_fraction: float, seed: int):
+    """The Mixed dataset: per task, round(fraction x n) expert episodes and the rest medium,
+    in a fixed random order per task (fields [task, episode, ...]). Shuffled so that every
+    contiguous range of episodes, such as the world model's held-out last 10%, holds both
+    kinds in proportion rather than only the expert ones."""
+    n_tasks, n_episodes = jax.tree.leaves(medium)[0].shape[:2]
+    n_expert = int(round(expert_fraction * n_episodes))
+    joined = jax.tree.map(lambda m, e: np.concatenate([np.asarray(m[:, :n_episodes - n_expert]),
+                                                       np.asarray(e[:, :n_expert])], 1),
+                          medium, expert)
+    rng = np.random.default_rng([seed, 1])
+    order = np.stack([rng.permutation(n_episodes) for _ in range(n_tasks)])    # [task, episode]
+    return jax.tree.map(lambda x: np.take_along_axis(
+        x, order.reshape(order.shape + (1,) * (x.ndim - 2)), 1), joined)
+
+
 def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
                      progress: bool = True, checkpoint_dir: str | None = None,
                      checkpoint_every_s: float = 30.0, log_dir: str | None = None
@@ -128,11 +144,8 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
         env, policy, p, task, k, data_cfg.episodes_per_task)))(both, both_tasks, keys)
     trajectories = {"medium": jax.tree.map(lambda x: x[:n_tasks], traj),
                     "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
-    n_expert = int(round(data_cfg.mixed_expert_fraction * data_cfg.episodes_per_task))
-    trajectories["mixed"] = jax.tree.map(
-        lambda m, e: jnp.concatenate([m[:, :data_cfg.episodes_per_task - n_expert],
-                                      e[:, :n_expert]], 1),
-        trajectories["medium"], trajectories["expert"])
+    trajectories["mixed"] = mix_episodes(trajectories["medium"], trajectories["expert"],
+                                         data_cfg.mixed_expert_fraction, data_cfg.seed)
     generator = {"sac": sac_cfg.__dict__, "data": data_cfg.__dict__,
                  "hash": stage_hash(sac_cfg, data_cfg), "sac_seconds": t_sac}
     sac_summary = {
