@@ -260,13 +260,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
     args = p.parse_args(argv)
     what = set(args.what)
-    if args.pipeline:
-        from experiments.run import error_exit
-        from metadt_jax.config import resolve
-        try:
-            resolve(args.pipeline, "paper", num_seeds=args.seeds)
-        except Exception as err:            # an env without presets: one line, exit 2
-            return error_exit(err)
     rows = []
 
     def emit(new_rows):
