@@ -25,5 +25,5 @@ def registered_names() -> list:
     return ENVS.names()
 
 
-__all__ = ["ENVS", "MJX_ENVS", "Env", "State", "TaskSplit", "TASK_SPLIT_SEED", "UnknownNameError", "make",
-           "registered_names"]
+__all__ = ["ENVS", "MJX_ENVS", "Env", "State", "TaskSplit", "TASK_SPLIT_SEED", "UnknownNameError",
+           "make", "registered_names"]
