@@ -17,6 +17,7 @@ from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_A
                                          resolve_stages, validate_stages)
 from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
+from metadt_jax.presets import preset_stage_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,8 +187,8 @@ def check_algo(algo: str) -> str:
 
 # Presets: per env, stage -> field overrides. "paper" follows the paper's Tables 4 and 6; the
 # default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds. A key
-# "stage@dataset" holds values for one dataset type only (Table 6 trains Meta-DT longer, and
-# on Cheetah-Dir with another learning rate, on the Expert and Mixed data).
+# "stage@expert" holds values for the Expert data only (metadt_jax.presets): Table 6 trains
+# Meta-DT longer, and on Cheetah-Dir with another learning rate, on the Expert and Mixed data.
 PRESETS = Registry("preset")
 _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
     "point_robot": {
@@ -312,6 +313,14 @@ for _name in ("paper", "default", "smoke"):
     PRESETS.register(_name, _name)
 
 
+def env_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
+    """preset name -> stage -> fields of the DT-family stages on `env`."""
+    if env not in _ENV_PRESETS:
+        raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
+                          f"{', '.join(sorted(_ENV_PRESETS))}")
+    return _ENV_PRESETS[env]
+
+
 def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: str = "zero_shot",
             dataset: str = "medium", seed: int = 0, num_seeds: int = 1,
             overrides: Dict[str, Dict[str, Any]] | None = None) -> RunConfig:
@@ -322,18 +331,10 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     check_algo(algo)
     check_choice("mode", mode, MODES)
     check_choice("dataset", dataset, DATASETS)
-    if env not in _ENV_PRESETS:
-        raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
-                          f"{', '.join(sorted(_ENV_PRESETS))}")
-    preset_stages = _ENV_PRESETS[env][preset]
-    stage_overrides = {k: dict(v) for k, v in preset_stages.items() if "@" not in k}
-    for stage, fields in preset_stages.items():         # "stage@dataset": this dataset only
-        name, _, only_for = stage.partition("@")
-        if only_for == dataset:
-            stage_overrides.setdefault(name, {}).update(fields)
+    stage_overrides = preset_stage_fields(env_presets(env)[preset], (dataset, algo))
     for stage, fields in (overrides or {}).items():
         stage_overrides.setdefault(stage, {}).update(fields)
-    baseline_stages = resolve_stages(env, preset, algo, stage_overrides)
+    baseline_stages = resolve_stages(env, preset, (dataset, algo), algo, stage_overrides)
     stages = {}
     for stage, cls in (("sac", SACConfig), ("data", DatasetConfig),
                        ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),

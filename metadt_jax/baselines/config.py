@@ -11,11 +11,12 @@ in minutes, "smoke" runs in seconds.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict
+from typing import Any, Dict, Tuple
 
 from envs.registry import Registry
 from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
+from metadt_jax.presets import preset_stage_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,16 +150,21 @@ _GENERIC = {
 BASELINE_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {"point_robot": _POINT_ROBOT}
 
 
-def resolve_stages(env: str, preset: str, algo: str,
+def baseline_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
+    """preset name -> stage -> fields of the TD baselines on `env`."""
+    return BASELINE_PRESETS.get(env, _GENERIC)
+
+
+def resolve_stages(env: str, preset: str, qualifiers: Tuple[str, ...], algo: str,
                    overrides: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
     """The baseline stages of one run: {"td": TDConfig, algo: its encoder config} for a TD
-    algorithm, {} for the DT family. `overrides` (stage -> fields) is consumed: baseline stages
-    are removed from it, checked for unknown fields whatever the algorithm."""
-    presets = BASELINE_PRESETS.get(env, _GENERIC)[preset]
+    algorithm, {} for the DT family. `qualifiers` (the run's dataset and algorithm) select the
+    preset's "stage@q" keys (metadt_jax.presets). `overrides` (stage -> fields) is consumed:
+    baseline stages are removed from it, checked for unknown fields whatever the algorithm."""
+    presets = preset_stage_fields(baseline_presets(env)[preset], qualifiers)
     stages = {}
     for stage, cls in STAGES.items():
-        fields = dict(presets.get(stage, {}))
-        fields.update(presets.get(f"{stage}@{algo}", {}))   # per-algorithm preset values
+        fields = presets.get(stage, {})
         fields.update(overrides.pop(stage, {}))
         unknown = set(fields) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
