@@ -240,12 +240,14 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
     other_data = dict(lr=other_lr, steps=other_dt_steps)
     return {
         "paper": {
-            # Table 4's steps and warm-up per task; 50 envs per task in lock step with 25
-            # updates after each step of them (README: SAC schedule). Checkpoints every 2k
-            # steps, not Table 4's 10k: in an H100 Cheetah-Vel run at 10k, the Medium range
-            # fell between checkpoints on many tasks (17 of 50 took the first checkpoint).
+            # Table 4's steps and warm-up per task; 50 envs per task in lock step with 50
+            # updates after each step of them: one update per env step, as in the paper
+            # (README: SAC schedule; half of that left the Cheetah-Vel 2.75 m/s expert at
+            # -107.7 instead of -97.4). Checkpoints every 2k steps, not Table 4's 10k: in an
+            # H100 Cheetah-Vel run at 10k, the Medium range fell between checkpoints on many
+            # tasks (17 of 50 took the first checkpoint).
             "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
-                        envs_per_task=50, updates_per_iteration=25),
+                        envs_per_task=50, updates_per_iteration=50),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps),
             "meta_dt@expert": other_data,

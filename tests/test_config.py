@@ -18,6 +18,8 @@ def test_paper_presets_follow_tables_4_and_6():
         c = resolve(env, "paper")
         assert (c.sac.total_steps, c.sac.warmup_steps, c.sac.save_every) == \
             (500000, warmup, 2000)
+        # One gradient update per env step (Table 4's schedule), with envs in lock step.
+        assert c.sac.updates_per_iteration == c.sac.envs_per_task == 50
         assert (c.meta_dt.seq_len, c.meta_dt.prompt_len, c.meta_dt.lr, c.meta_dt.steps) == \
             (20, 5, lr, steps)
         assert c.world_model.context_horizon == 4 and c.meta_dt.batch_size == 128
