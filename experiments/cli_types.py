@@ -43,6 +43,15 @@ def mjx_env_list(text: str) -> tuple:
     return choice_list(text, MJX_ENVS, "MJX env")
 
 
+def mjx_env(text: str) -> str:
+    """One MJX env name."""
+    from envs import MJX_ENVS
+    if text not in MJX_ENVS:
+        raise argparse.ArgumentTypeError(f"unknown MJX env {text!r}; valid: "
+                                         f"{', '.join(MJX_ENVS)}")
+    return text
+
+
 def env_name(text: str) -> str:
     """One registered env name."""
     from envs import registered_names

@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from experiments import bench, bench_envs, bench_metaworld, physics_effect
+from experiments import bench, bench_envs, bench_metaworld, physics_effect, sac_schedule
 from experiments.cli_types import choice_list, positive_int, positive_int_list
 
 
@@ -33,6 +33,9 @@ def test_value_types_by_hand():
     (bench_metaworld.main, ["--env", "ant_dir"], "argument --env: invalid choice: 'ant_dir'"),
     (physics_effect.main, ["--envs", "ant_dir,reach"], "unknown MJX env 'reach'"),
     (physics_effect.main, ["--episodes", "-1"], "argument --episodes: must be an integer >= 1"),
+    (sac_schedule.main, ["--env", "cheetah_vel,ant_dir"], "unknown MJX env 'cheetah_vel,ant_dir'"),
+    (sac_schedule.main, ["--updates", "25,0"], "argument --updates: must be comma-separated"),
+    (sac_schedule.main, ["--task-ids", "3,x"], "argument --task-ids: must be comma-separated task"),
 ])
 def test_bad_value_one_error_line_exit_2(capsys, main, argv, match):
     with pytest.raises(SystemExit) as exit_info:
