@@ -49,19 +49,19 @@ def task_id_list(text: str) -> tuple:
 def schedule_run(env, tasks, sac_cfg, updates: int) -> list:
     from metadt_jax.collect.build_datasets import score_checkpoints, train_sac
     from metadt_jax.collect.rollout import rollout_episodes
-    from metadt_jax.collect.sac import Actor, make_policy
+    from metadt_jax.collect.sac import make_policy
+    from metadt_jax.config import ROLLOUT_ACTIONS
     cfg = dataclasses.replace(sac_cfg, updates_per_iteration=updates)
     t0 = time.perf_counter()
-    checkpoints, returns = train_sac(env, tasks, cfg, jax.random.key(0))
+    checkpoints, _ = train_sac(env, tasks, cfg, jax.random.key(0))
     sac_s = time.perf_counter() - t0
     scores = score_checkpoints(env, tasks, checkpoints, cfg, jax.random.key(1))
     rows = [{"updates_per_iteration": updates, "envs_per_task": cfg.envs_per_task,
              "total_steps": cfg.total_steps, "sac_s": round(sac_s, 1),
              "scores_by_checkpoint": np.round(scores, 1).tolist()}]
-    actor = Actor(cfg.hidden, env.act_dim)
-    deterministic = lambda params, obs, key: env.action_high * jnp.tanh(actor.apply(params, obs)[0])
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    for name, policy in (("stochastic", make_policy(env, cfg)), ("deterministic", deterministic)):
+    for name in ROLLOUT_ACTIONS:
+        policy = make_policy(env, cfg, name)
         for i in range(n_tasks):
             final = jax.tree.map(lambda x: x[i, -1], checkpoints)
             task = jax.tree.map(lambda x: x[i], tasks)

@@ -40,12 +40,19 @@ class SACConfig:
     random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
 
 
+ROLLOUT_ACTIONS = ("stochastic", "deterministic")
+
+
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
     episodes_per_task: int = 100
     medium_low: float = 1 / 3      # medium: normalised return in [medium_low, medium_high]
     medium_high: float = 1 / 2
     mixed_expert_fraction: float = 0.3
+    # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
+    # policy (the original code; with the fixed entropy ratio 0.2 of Table 4 its action noise
+    # costs Cheetah-Vel experts ~30 return), "deterministic" takes tanh(mean).
+    rollout_actions: str = "stochastic"
     seed: int = 0                  # seed of SAC and of the rollouts
 
 
@@ -399,6 +406,7 @@ def validate(cfg: RunConfig) -> None:
           "0 < low <= high < 1", (d.medium_low, d.medium_high))
     check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
           d.mixed_expert_fraction)
+    check_choice("data.rollout_actions", d.rollout_actions, ROLLOUT_ACTIONS)
     check(w.context_horizon >= 1, "world_model.context_horizon (h)", "an integer >= 1",
           w.context_horizon)
     check(w.steps % w.valid_every == 0, "world_model.steps",

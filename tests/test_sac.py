@@ -6,8 +6,9 @@ import pytest
 import envs
 from metadt_jax.collect.build_datasets import mix_episodes, select_medium
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
-from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
-from metadt_jax.config import SACConfig
+from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
+from metadt_jax.config import SACConfig, resolve
+from metadt_jax.errors import ConfigError
 
 
 def test_select_medium_by_hand():
@@ -63,6 +64,24 @@ def test_sac_vmapped_over_tasks_runs_and_checkpoints():
     assert traj.observations.shape == (3, 2, 20, 2) and traj.rewards.shape == (3, 2, 20)
     assert float(jnp.abs(traj.actions).max()) <= 0.1 + 1e-6
     np.testing.assert_allclose(traj.next_observations[:, :, :-1], traj.observations[:, :, 1:])
+
+
+def test_deterministic_rollout_actions_take_the_mode():
+    env = envs.make("point_robot")
+    cfg = SACConfig(hidden=16)
+    params = Actor(16, env.act_dim).init(jax.random.key(0), jnp.zeros(env.obs_dim))
+    obs = jnp.array([0.2, -0.4])
+    mean, _ = Actor(16, env.act_dim).apply(params, obs)
+    mode = make_policy(env, cfg, "deterministic")
+    sample = make_policy(env, cfg, "stochastic")
+    k1, k2 = jax.random.key(1), jax.random.key(2)
+    np.testing.assert_allclose(mode(params, obs, k1), env.action_high * np.tanh(mean), rtol=1e-6)
+    np.testing.assert_array_equal(mode(params, obs, k1), mode(params, obs, k2))
+    assert not np.allclose(sample(params, obs, k1), sample(params, obs, k2))
+    with pytest.raises(ValueError, match="actions must be one of stochastic, deterministic"):
+        make_policy(env, cfg, "greedy")
+    with pytest.raises(ConfigError, match="data.rollout_actions must be one of"):
+        resolve("point_robot", "smoke", overrides={"data": {"rollout_actions": "greedy"}})
 
 
 def test_random_policy_rollout_matches_reward_formula():

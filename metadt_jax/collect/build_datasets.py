@@ -1,7 +1,8 @@
 """Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint whose normalised
 return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high], Expert = the
 final (converged) policy, Mixed = the first (1 - f) of the medium and the first f of the expert
-episodes of each task. Trajectories sample the stochastic policy."""
+episodes of each task. Trajectories sample the stochastic policy (the original code), or take
+its mode with `data.rollout_actions="deterministic"`."""
 from __future__ import annotations
 
 import time
@@ -52,9 +53,11 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     return checkpoints, np.asarray(returns)
 
 
-def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key) -> np.ndarray:
-    """Mean return of every checkpoint on its own task: [task, n_ckpt]."""
-    policy = make_policy(env, cfg)
+def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key,
+                      actions: str = "stochastic") -> np.ndarray:
+    """Mean return of every checkpoint on its own task, acting as the dataset rollouts do
+    (`actions`, see make_policy): [task, n_ckpt]."""
+    policy = make_policy(env, cfg, actions)
 
     def score_one(params, task, key):
         return rollout_episodes(env, policy, params, task, key, cfg.score_episodes).rewards.sum(
@@ -127,11 +130,11 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
         save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
                                                 "save_every": sac_cfg.save_every})
         remove(partial)
-    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score)
+    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score, data_cfg.rollout_actions)
     r_random = random_returns(env, tasks, k_random, sac_cfg.random_episodes)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
-    policy = make_policy(env, sac_cfg)
+    policy = make_policy(env, sac_cfg, data_cfg.rollout_actions)
     pick = lambda ids: jax.tree.map(lambda x: x[jnp.arange(n_tasks), ids], checkpoints)
     last = np.full(n_tasks, scores.shape[1] - 1)
     # Medium and expert rollouts as one batch of 2 x n_tasks agents: one compiled program.

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from envs.base import Env
-from metadt_jax.config import SACConfig
+from metadt_jax.config import ROLLOUT_ACTIONS, SACConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -53,9 +53,15 @@ def sample_action(actor: Actor, params, obs, key, action_high: float):
     return action_high * jnp.tanh(u), log_prob
 
 
-def make_policy(env: Env, cfg: SACConfig):
-    """The stochastic SAC policy in the rollout `Policy` signature."""
+def make_policy(env: Env, cfg: SACConfig, actions: str = "stochastic"):
+    """The SAC policy in the rollout `Policy` signature: "stochastic" samples the squashed
+    Gaussian (the original code's dataset rollouts), "deterministic" takes its mode
+    action_high * tanh(mean)."""
+    if actions not in ROLLOUT_ACTIONS:
+        raise ValueError(f"actions must be one of {', '.join(ROLLOUT_ACTIONS)}; got {actions!r}")
     actor = Actor(cfg.hidden, env.act_dim)
+    if actions == "deterministic":
+        return lambda params, obs, key: env.action_high * jnp.tanh(actor.apply(params, obs)[0])
     return lambda params, obs, key: sample_action(actor, params, obs, key, env.action_high)[0]
 
 
