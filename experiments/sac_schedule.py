@@ -59,18 +59,17 @@ def schedule_run(env, tasks, sac_cfg, updates: int) -> list:
     rows = [{"updates_per_iteration": updates, "envs_per_task": cfg.envs_per_task,
              "total_steps": cfg.total_steps, "sac_s": round(sac_s, 1),
              "scores_by_checkpoint": np.round(scores, 1).tolist()}]
-    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    final = jax.tree.map(lambda x: x[:, -1], checkpoints)
     for name in ROLLOUT_ACTIONS:
         policy = make_policy(env, cfg, name)
-        for i in range(n_tasks):
-            final = jax.tree.map(lambda x: x[i, -1], checkpoints)
-            task = jax.tree.map(lambda x: x[i], tasks)
-            episodes = jax.jit(lambda p, t, k: rollout_episodes(env, policy, p, t, k, 10))(
-                final, task, jax.random.key(2))
-            rows.append({"updates_per_iteration": updates, "task": i, "policy": name,
-                         "return": round(float(np.asarray(episodes.rewards).sum(-1).mean()), 2),
-                         "sum_sq_action": round(float(np.asarray(
-                             jnp.square(episodes.actions).sum((-1, -2))).mean()), 2)})
+        # Every task's 10 episodes in one program, from the same reset keys.
+        episodes = jax.jit(jax.vmap(lambda p, t: rollout_episodes(
+            env, policy, p, t, jax.random.key(2), 10)))(final, tasks)
+        returns = np.asarray(episodes.rewards).sum(-1).mean(-1)                  # [task]
+        sum_sq = np.asarray(jnp.square(episodes.actions).sum((-1, -2))).mean(-1)  # [task]
+        rows += [{"updates_per_iteration": updates, "task": i, "policy": name,
+                  "return": round(float(returns[i]), 2),
+                  "sum_sq_action": round(float(sum_sq[i]), 2)} for i in range(len(returns))]
     return rows
 
 
