@@ -82,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("--task-ids", type=task_id_list, default=None)
     args = p.parse_args(argv)
     import envs
+    from experiments.run import UsageError, error_exit
     from metadt_jax.config import resolve
     env = envs.make(args.env)
     split = env.task_split()
@@ -91,16 +92,14 @@ def main(argv=None) -> int:
     total = args.total_steps or sac_cfg.total_steps
     # Ten checkpoints, each at the end of a whole round of envs_per_task episodes.
     unit = 10 * sac_cfg.envs_per_task * env.episode_len
-    errors = []
     if max(task_ids) >= n_tasks:
-        errors.append(f"--task-ids must be below {n_tasks} (the {args.env} task count); "
-                      f"got {','.join(map(str, task_ids))}")
+        return error_exit(UsageError(
+            f"--task-ids must be below {n_tasks} (the {args.env} task count); "
+            f"got {','.join(map(str, task_ids))}"))
     if total % unit:
-        errors.append(f"--total-steps must be a multiple of {unit} (10 checkpoints x "
-                      f"{sac_cfg.envs_per_task} envs x {env.episode_len} steps); got {total}")
-    if errors:
-        print(f"error: {errors[0]}", file=sys.stderr)
-        return 2
+        return error_exit(UsageError(
+            f"--total-steps must be a multiple of {unit} (10 checkpoints x "
+            f"{sac_cfg.envs_per_task} envs x {env.episode_len} steps); got {total}"))
     sac_cfg = dataclasses.replace(sac_cfg, total_steps=total, save_every=total // 10)
     tasks = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[list(task_ids)]), split.tasks)
     print(json.dumps({"env": args.env, "task_ids": list(task_ids),

@@ -14,7 +14,7 @@ from typing import Any, Dict, Optional
 
 from envs.registry import Registry, UnknownNameError
 from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_ALGOS,
-                                         resolve_stages, validate_stages)
+                                         baseline_presets, resolve_stages, validate_stages)
 from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
 from metadt_jax.presets import preset_stage_fields
@@ -340,10 +340,12 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     check_algo(algo)
     check_choice("mode", mode, MODES)
     check_choice("dataset", dataset, DATASETS)
-    stage_overrides = preset_stage_fields(env_presets(env)[preset], (dataset, algo))
+    # The DT-family and the TD-baseline presets name disjoint stages: one merge serves both.
+    preset_fields = {**env_presets(env)[preset], **baseline_presets(env)[preset]}
+    stage_overrides = preset_stage_fields(preset_fields, (dataset, algo))
     for stage, fields in (overrides or {}).items():
         stage_overrides.setdefault(stage, {}).update(fields)
-    baseline_stages = resolve_stages(env, preset, (dataset, algo), algo, stage_overrides)
+    baseline_stages = resolve_stages(algo, stage_overrides)
     stages = {}
     for stage, cls in (("sac", SACConfig), ("data", DatasetConfig),
                        ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),

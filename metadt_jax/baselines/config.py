@@ -11,12 +11,11 @@ in minutes, "smoke" runs in seconds.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, Tuple
+from typing import Any, Dict
 
 from envs.registry import Registry
 from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
-from metadt_jax.presets import preset_stage_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,17 +154,14 @@ def baseline_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
     return BASELINE_PRESETS.get(env, _GENERIC)
 
 
-def resolve_stages(env: str, preset: str, qualifiers: Tuple[str, ...], algo: str,
-                   overrides: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
+def resolve_stages(algo: str, fields_by_stage: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
     """The baseline stages of one run: {"td": TDConfig, algo: its encoder config} for a TD
-    algorithm, {} for the DT family. `qualifiers` (the run's dataset and algorithm) select the
-    preset's "stage@q" keys (metadt_jax.presets). `overrides` (stage -> fields) is consumed:
-    baseline stages are removed from it, checked for unknown fields whatever the algorithm."""
-    presets = preset_stage_fields(baseline_presets(env)[preset], qualifiers)
+    algorithm, {} for the DT family. `fields_by_stage` (stage -> fields: the preset's, then the
+    user's) is consumed: baseline stages are removed from it, checked for unknown fields
+    whatever the algorithm."""
     stages = {}
     for stage, cls in STAGES.items():
-        fields = presets.get(stage, {})
-        fields.update(overrides.pop(stage, {}))
+        fields = fields_by_stage.pop(stage, {})
         unknown = set(fields) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ConfigError(f"unknown {stage} field(s) {sorted(unknown)}; valid: "
