@@ -44,8 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "stages: sac, data, world_model, meta_dt, eval, split; td, corro, csro "
                         "for the TD baselines)")
     p.add_argument("--checkpoint-every", default="30", metavar="SECONDS",
-                   help="save the state of long stages this often, so a killed run resumes "
-                        "when restarted with the same command (default 30)")
+                   help="save the state of long stages this often (and never sooner than 9x "
+                        "the last save's duration), so a killed run resumes when restarted "
+                        "with the same command (default 30)")
     p.add_argument("--devices", default="1",
                    help="split world-model and Meta-DT batches over this many devices "
                         "(data parallel; 0 = all; default 1)")

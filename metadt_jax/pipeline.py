@@ -16,7 +16,8 @@ import numpy as np
 
 import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
-from metadt_jax.collect.build_datasets import collect_datasets
+from metadt_jax.collect.build_datasets import (load_dataset_policies, rollout_datasets,
+                                               save_dataset_policies, train_dataset_policies)
 from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 from metadt_jax.data.sampling import reward_bin_edges, state_normalizer, target_return
@@ -60,15 +61,29 @@ def dataset_path(cache: str, cfg: RunConfig, dataset_type: str) -> str:
 def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
                     checkpoint_every_s: float = 30.0, log_dir: str | None = None
                     ) -> OfflineDataset:
-    """Stage 1: SAC + rollouts for medium, expert and mixed, unless already on disk."""
+    """Stage 1: the medium, expert and mixed datasets, unless already on disk. They are rolled
+    out of the dataset policies (`policies.npz` beside them: each task's Medium and Expert SAC
+    actor), which SAC trains only when that file is absent, so a cache that holds the few-MB
+    policies file alone regenerates the datasets in seconds."""
     paths = {t: dataset_path(cache, cfg, t) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
-        actors = os.path.join(os.path.dirname(paths["medium"]), "sac_actor_checkpoints")
-        datasets = collect_datasets(env, env.task_split(), cfg.sac, cfg.data, progress, actors,
-                                    checkpoint_every_s, log_dir)
+        folder = os.path.dirname(paths["medium"])
+        policies_path, data_hash = policies_file(folder), stage_hash(cfg.sac, cfg.data)
+        if os.path.exists(policies_path):
+            policies = load_dataset_policies(policies_path, data_hash)
+        else:
+            policies = train_dataset_policies(
+                env, env.task_split(), cfg.sac, cfg.data, progress,
+                os.path.join(folder, "sac_actor_checkpoints"), checkpoint_every_s, log_dir)
+            save_dataset_policies(policies_path, policies, data_hash)
+        datasets = rollout_datasets(env, env.task_split(), cfg.sac, cfg.data, policies)
         for name, path in paths.items():
             save_dataset(path, datasets[name])
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
+
+
+def policies_file(dataset_folder: str) -> str:
+    return os.path.join(dataset_folder, "policies.npz")
 
 
 def _check_finite(stage: str, step: int, losses) -> None:

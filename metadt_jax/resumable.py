@@ -15,13 +15,22 @@ from metadt_jax.progress import Progress
 # advance(carry, done, n) -> (carry, metrics for the progress line)
 Advance = Callable[[Any, int, int], tuple]
 
+# A save of a large carry takes seconds (SAC's replay buffers: 4.7 GB for 50 Cheetah-Vel tasks
+# at 500k steps), so the next save also waits this many times as long as the last one took:
+# saving then costs at most 1 / (1 + ratio) = 10% of a stage's wall time.
+SAVE_WAIT_RATIO = 9.0
+
+
+def save_due(seconds_since_save: float, last_save_seconds: float, every_s: float) -> bool:
+    return seconds_since_save >= max(every_s, SAVE_WAIT_RATIO * last_save_seconds)
+
 
 @dataclasses.dataclass(frozen=True)
 class LoopOptions:
     """How a long stage reports and protects itself."""
     partial_dir: Optional[str] = None   # where its state is saved; None: not resumable
     config_hash: str = ""               # a partial state of another config is refused
-    checkpoint_every_s: float = 30.0
+    checkpoint_every_s: float = 30.0    # at least; see SAVE_WAIT_RATIO
     progress: bool = True               # progress lines on stderr
     log_dir: Optional[str] = None       # CSV and TensorBoard logs of the metrics
 
@@ -38,14 +47,16 @@ def run_resumable(stage: str, total: int, chunk: int, carry, advance: Advance,
     bar = Progress(stage, total, unit, opts.progress, log_dir=opts.log_dir)
     if done:
         bar.note(f"resuming at {done}/{total} {unit} from {partial_dir}")
-    last_save = time.perf_counter()
+    last_save, save_seconds = time.perf_counter(), 0.0
     while done < total:
         n = min(chunk, total - done)
         carry, metrics = advance(carry, done, n)
         done += n
         bar.update(done, **metrics)
-        if (partial_dir is not None and done < total
-                and time.perf_counter() - last_save >= opts.checkpoint_every_s):
+        if (partial_dir is not None and done < total and save_due(
+                time.perf_counter() - last_save, save_seconds, opts.checkpoint_every_s)):
+            started = time.perf_counter()
             save_tree(partial_dir, carry, {"config_hash": config_hash, "done": done})
             last_save = time.perf_counter()
+            save_seconds = last_save - started
     return carry

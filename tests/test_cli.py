@@ -9,7 +9,7 @@ import pytest
 
 from experiments.run import main
 from metadt_jax.config import resolve
-from metadt_jax.pipeline import dataset_path
+from metadt_jax.pipeline import dataset_path, policies_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -181,6 +181,49 @@ def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
     out = tmp_path / "out"
     _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
                              "--cache", cache], "corrupt or truncated")
+    assert not out.exists()
+
+
+def _cache_with_policies_only(tmp_path, smoke_run, content_fn=lambda b: b):
+    """A fresh cache holding the smoke run's dataset policies file (through content_fn) and
+    no dataset."""
+    _, cache, _, _ = smoke_run
+    cfg = resolve("point_robot", "smoke")
+    src = policies_file(os.path.dirname(dataset_path(cache, cfg, "medium")))
+    new_cache = str(tmp_path / "cache")
+    dst = policies_file(os.path.dirname(dataset_path(new_cache, cfg, "medium")))
+    os.makedirs(os.path.dirname(dst))
+    open(dst, "wb").write(content_fn(open(src, "rb").read()))
+    return cfg, cache, new_cache
+
+
+def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, monkeypatch):
+    """The policies file (each task's Medium and Expert actor) is all a cache needs: the three
+    datasets come back bit-identical, metadata included, without SAC."""
+    import envs
+    from metadt_jax import pipeline
+    from metadt_jax.data.dataset import load_dataset
+
+    cfg, cache, new_cache = _cache_with_policies_only(tmp_path, smoke_run)
+
+    def no_sac(*args, **kwargs):
+        raise AssertionError("SAC ran although the policies file was there")
+
+    monkeypatch.setattr(pipeline, "train_dataset_policies", no_sac)
+    pipeline.ensure_datasets(cfg, envs.make("point_robot"), new_cache, progress=False)
+    for t in ("medium", "expert", "mixed"):
+        old = load_dataset(dataset_path(cache, cfg, t))
+        new = load_dataset(dataset_path(new_cache, cfg, t))
+        assert new.metadata == old.metadata
+        for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
+            np.testing.assert_array_equal(getattr(new, name), getattr(old, name))
+
+
+def test_corrupt_policies_file(capsys, tmp_path, smoke_run):
+    _, _, new_cache = _cache_with_policies_only(tmp_path, smoke_run, lambda b: b[: len(b) // 2])
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
+                             "--cache", new_cache], "dataset policies")
     assert not out.exists()
 
 

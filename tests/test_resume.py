@@ -10,7 +10,7 @@ from metadt_jax import progress
 from metadt_jax.collect.build_datasets import train_sac
 from metadt_jax.config import SACConfig, resolve
 from metadt_jax.pipeline import train_world_models
-from metadt_jax.resumable import LoopOptions
+from metadt_jax.resumable import LoopOptions, save_due
 
 
 def _interrupt_after(monkeypatch, n_updates):
@@ -64,3 +64,12 @@ def test_world_model_resumes_to_the_same_parameters(tmp_path, monkeypatch):
             train_world_models(cfg, env, data, [0, 1], opts)
     resumed = train_world_models(cfg, env, data, [0, 1], opts)
     _same(reference, resumed)
+
+
+def test_a_slow_save_spaces_out_the_next_ones():
+    # every 30 s; a 0.5 s save leaves it at 30 s, a 10 s save (a large replay buffer) makes
+    # the next one wait 9 x 10 = 90 s.
+    assert not save_due(29.9, 0.5, 30.0) and save_due(30.0, 0.5, 30.0)
+    assert not save_due(60.0, 10.0, 30.0) and not save_due(89.9, 10.0, 30.0)
+    assert save_due(90.0, 10.0, 30.0)
+    assert save_due(0.0, 0.0, 0.0)                     # --checkpoint-every 0: every chunk

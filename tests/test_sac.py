@@ -4,11 +4,13 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax.collect.build_datasets import mix_episodes, select_medium
+from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_policies,
+                                               mix_episodes, save_dataset_policies,
+                                               select_medium)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig, resolve
-from metadt_jax.errors import ConfigError
+from metadt_jax.errors import ConfigError, DatasetError
 
 
 def test_select_medium_by_hand():
@@ -82,6 +84,27 @@ def test_deterministic_rollout_actions_take_the_mode():
         make_policy(env, cfg, "greedy")
     with pytest.raises(ConfigError, match="data.rollout_actions must be one of"):
         resolve("point_robot", "smoke", overrides={"data": {"rollout_actions": "greedy"}})
+
+
+def test_dataset_policies_file_round_trip_and_refusals(tmp_path):
+    actor = Actor(8, 2)
+    params = jax.vmap(lambda k: actor.init(k, jnp.zeros(2)))(jax.random.split(jax.random.key(0), 3))
+    expert = jax.tree.map(lambda x: x + 1.0, params)
+    policies = DatasetPolicies(params, expert, {"medium_checkpoint": [0, 2, 1], "sac_seconds": 1.5})
+    path = str(tmp_path / "policies.npz")
+    save_dataset_policies(path, policies, "abc")
+    loaded = load_dataset_policies(path, "abc")
+    assert loaded.summary == policies.summary
+    for got, want in ((loaded.medium, params), (loaded.expert, expert)):
+        assert jax.tree.structure(got) == jax.tree.structure(want)
+        jax.tree.map(np.testing.assert_array_equal, got, want)
+    with pytest.raises(DatasetError, match="made for config 'abc', this run has 'xyz'"):
+        load_dataset_policies(path, "xyz")
+    open(path, "wb").write(b"not a zip")
+    with pytest.raises(DatasetError, match="cannot be read"):
+        load_dataset_policies(path, "abc")
+    with pytest.raises(DatasetError, match="cannot be read"):
+        load_dataset_policies(str(tmp_path / "missing.npz"), "abc")
 
 
 def test_random_policy_rollout_matches_reward_formula():

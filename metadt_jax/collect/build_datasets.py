@@ -2,15 +2,23 @@
 return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high], Expert = the
 final (converged) policy, Mixed = the first (1 - f) of the medium and the first f of the expert
 episodes of each task. Trajectories sample the stochastic policy (the original code), or take
-its mode with `data.rollout_actions="deterministic"`."""
+its mode with `data.rollout_actions="deterministic"`.
+
+Two stages: `train_dataset_policies` (SAC, scoring, selection: minutes on a GPU) gives a small
+`DatasetPolicies` (the chosen actors), and `rollout_datasets` rolls the datasets out of it
+(seconds). The policies file travels where the datasets are too large to."""
 from __future__ import annotations
 
+import io
+import json
 import time
-from typing import Dict
+import zipfile
+from typing import Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
 from metadt_jax.checkpoint import remove, save_tree
@@ -18,6 +26,8 @@ from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
+from metadt_jax.errors import DatasetError
+from metadt_jax.io import atomic_path
 from metadt_jax.resumable import LoopOptions, run_resumable
 
 
@@ -109,15 +119,24 @@ def mix_episodes(medium, expert, expert_fraction: float, seed: int):
         x, order.reshape(order.shape + (1,) * (x.ndim - 2)), 1), joined)
 
 
-def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
-                     progress: bool = True, checkpoint_dir: str | None = None,
-                     checkpoint_every_s: float = 30.0, log_dir: str | None = None
-                     ) -> Dict[str, OfflineDataset]:
-    """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets.
-    With `checkpoint_dir`, the actor checkpoints ([task, n_ckpt, ...]) are saved there and SAC
+class DatasetPolicies(NamedTuple):
+    """What the three datasets are rolled out from: per task, the Medium and the Expert SAC
+    actor (params with a leading task axis) and the record of how they were chosen (JSON-able:
+    checkpoint scores, R_random, the Medium checkpoint, SAC's wall time). A few MB where the
+    datasets are hundreds, and `rollout_datasets` turns it back into the same datasets."""
+    medium: dict
+    expert: dict
+    summary: dict
+
+
+def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
+                           data_cfg: DatasetConfig, progress: bool = True,
+                           checkpoint_dir: str | None = None, checkpoint_every_s: float = 30.0,
+                           log_dir: str | None = None) -> DatasetPolicies:
+    """SAC on every task, checkpoint scoring and the Medium selection (paper App. B.2).
+    With `checkpoint_dir`, every actor checkpoint ([task, n_ckpt, ...]) is saved there and SAC
     resumes from `checkpoint_dir + ".partial"` after an interruption."""
-    key = jax.random.key(data_cfg.seed)
-    k_sac, k_score, k_random, k_medium, k_expert = jax.random.split(key, 5)
+    k_sac, k_score, k_random, _, _ = jax.random.split(jax.random.key(data_cfg.seed), 5)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
@@ -134,12 +153,33 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     r_random = random_returns(env, tasks, k_random, sac_cfg.random_episodes)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
+    chosen = normalised[np.arange(n_tasks), medium_ids]
+    pick = lambda ids: jax.tree.map(lambda x: np.asarray(x[jnp.arange(n_tasks), ids]),
+                                    checkpoints)
+    summary = {
+        "sac_seconds": t_sac,
+        "random_return": r_random.tolist(), "expert_return": scores[:, -1].tolist(),
+        "medium_checkpoint": medium_ids.tolist(),
+        "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
+        "medium_normalised_return": chosen.tolist(),
+        "medium_in_range": bool(np.all((chosen >= data_cfg.medium_low) &
+                                       (chosen <= data_cfg.medium_high))),
+        "checkpoint_scores": scores.tolist(),
+        "final_training_episode_return": train_returns[:, -1].tolist(),
+    }
+    return DatasetPolicies(pick(jnp.asarray(medium_ids)),
+                           pick(jnp.full(n_tasks, scores.shape[1] - 1)), summary)
+
+
+def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
+                     policies: DatasetPolicies) -> Dict[str, OfflineDataset]:
+    """The medium, expert and mixed datasets: `data_cfg.episodes_per_task` episodes of each
+    task's Medium and Expert actor (one compiled program for both), Mixed drawn from them."""
+    _, _, _, k_medium, k_expert = jax.random.split(jax.random.key(data_cfg.seed), 5)
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     policy = make_policy(env, sac_cfg, data_cfg.rollout_actions)
-    pick = lambda ids: jax.tree.map(lambda x: x[jnp.arange(n_tasks), ids], checkpoints)
-    last = np.full(n_tasks, scores.shape[1] - 1)
-    # Medium and expert rollouts as one batch of 2 x n_tasks agents: one compiled program.
-    both = jax.tree.map(lambda m, e: jnp.concatenate([m, e]), pick(jnp.asarray(medium_ids)),
-                        pick(jnp.asarray(last)))
+    both = jax.tree.map(lambda m, e: jnp.concatenate([m, e]), policies.medium, policies.expert)
     both_tasks = jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks)
     keys = jnp.concatenate([jax.random.split(k_medium, n_tasks),
                             jax.random.split(k_expert, n_tasks)])
@@ -149,20 +189,9 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                     "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
     trajectories["mixed"] = mix_episodes(trajectories["medium"], trajectories["expert"],
                                          data_cfg.mixed_expert_fraction, data_cfg.seed)
+    summary = dict(policies.summary)
     generator = {"sac": sac_cfg.__dict__, "data": data_cfg.__dict__,
-                 "hash": stage_hash(sac_cfg, data_cfg), "sac_seconds": t_sac}
-    sac_summary = {
-        "random_return": r_random.tolist(), "expert_return": scores[:, -1].tolist(),
-        "medium_checkpoint": medium_ids.tolist(),
-        "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
-        "medium_normalised_return": normalised[np.arange(n_tasks), medium_ids].tolist(),
-        "medium_in_range": bool(np.all((normalised[np.arange(n_tasks), medium_ids] >=
-                                        data_cfg.medium_low) &
-                                       (normalised[np.arange(n_tasks), medium_ids] <=
-                                        data_cfg.medium_high))),
-        "checkpoint_scores": scores.tolist(),
-        "final_training_episode_return": train_returns[:, -1].tolist(),
-    }
+                 "hash": stage_hash(sac_cfg, data_cfg), "sac_seconds": summary.pop("sac_seconds")}
     datasets = {}
     for name, traj in trajectories.items():
         arrays = {"observations": traj.observations, "actions": traj.actions,
@@ -170,5 +199,58 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                   "terminals": np.zeros(traj.rewards.shape, bool)}
         datasets[name] = make_dataset(jax.tree.map(np.asarray, arrays), env=env,
                                       dataset_type=name, split_json=split.to_json(),
-                                      generator=generator, extra={"sac": sac_summary})
+                                      generator=generator, extra={"sac": summary})
     return datasets
+
+
+def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
+                     progress: bool = True, checkpoint_dir: str | None = None,
+                     checkpoint_every_s: float = 30.0, log_dir: str | None = None
+                     ) -> Dict[str, OfflineDataset]:
+    """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets:
+    `rollout_datasets` of `train_dataset_policies`."""
+    policies = train_dataset_policies(env, split, sac_cfg, data_cfg, progress, checkpoint_dir,
+                                      checkpoint_every_s, log_dir)
+    return rollout_datasets(env, split, sac_cfg, data_cfg, policies)
+
+
+_POLICY_FORMAT = "metadt-jax dataset policies 1"
+
+
+def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str) -> None:
+    """One zip archive (atomic write): every actor leaf as `<medium|expert>/<param path>.npy`
+    and metadata.json with the config hash and the selection summary."""
+    with atomic_path(path) as tmp:
+        with zipfile.ZipFile(tmp, "w") as archive:
+            for kind in ("medium", "expert"):
+                for name, leaf in flatten_dict(getattr(policies, kind), sep="/").items():
+                    buffer = io.BytesIO()
+                    np.save(buffer, np.asarray(leaf), allow_pickle=False)
+                    archive.writestr(f"{kind}/{name}.npy", buffer.getvalue())
+            archive.writestr("metadata.json", json.dumps(
+                {"format": _POLICY_FORMAT, "config_hash": config_hash,
+                 "summary": policies.summary}, sort_keys=True))
+
+
+def load_dataset_policies(path: str, config_hash: str) -> DatasetPolicies:
+    """Reads `save_dataset_policies`' archive; raises DatasetError if it cannot be read or was
+    made for another SAC / dataset config."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            meta = json.loads(archive.read("metadata.json"))
+            trees = {"medium": {}, "expert": {}}
+            for member in archive.namelist():
+                kind, _, name = member.partition("/")
+                if kind in trees and name.endswith(".npy"):
+                    trees[kind][name[:-4]] = np.load(io.BytesIO(archive.read(member)),
+                                                     allow_pickle=False)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as err:
+        raise DatasetError(f"dataset policies {path} cannot be read ({type(err).__name__}: "
+                           f"{str(err)[:160]})") from None
+    if meta.get("format") != _POLICY_FORMAT or not trees["medium"] or not trees["expert"]:
+        raise DatasetError(f"dataset policies {path} is not a metadt-jax policy archive")
+    if meta.get("config_hash") != config_hash:
+        raise DatasetError(f"dataset policies {path} were made for config "
+                           f"{meta.get('config_hash')!r}, this run has {config_hash!r}")
+    return DatasetPolicies(unflatten_dict(trees["medium"], sep="/"),
+                           unflatten_dict(trees["expert"], sep="/"), meta["summary"])
