@@ -60,11 +60,13 @@ class UsageError(Exception):
 
 
 def error_exit(err: BaseException, interrupted: str = "interrupted") -> int:
-    """A CLI failure as one `error:` line on stderr and its exit code (130 for Ctrl-C, else 2);
-    a bug (an error with no user-facing line) is re-raised with its traceback."""
+    """A CLI failure as one `error:` line on stderr and its exit code (130 for Ctrl-C or
+    SIGTERM, else 2); a bug (an error with no user-facing line) is re-raised with its
+    traceback."""
     from metadt_jax.errors import error_line
     if isinstance(err, KeyboardInterrupt):
-        line, code = interrupted, 130
+        # A stage stopped by SIGTERM says where it stopped and where its state is.
+        line, code = (f"{interrupted}: {err}" if str(err) else interrupted), 130
     else:
         line, code = (str(err) if isinstance(err, UsageError) else error_line(err)), 2
     if line is None:

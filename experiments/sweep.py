@@ -128,7 +128,7 @@ def main(argv=None) -> int:
             "cells": [{"name": c.name(), "path": os.path.relpath(c.path(args.out), args.out),
                        "state": states[c.name()]} for c, _ in cells]})
     except (Exception, KeyboardInterrupt) as err:
-        return error_exit(err, "interrupted; rerun the same command to continue")
+        return error_exit(err, "interrupted (rerun the same command to continue)")
     print(f"[sweep] {len(cells)} cells done; report: python -m experiments.report {args.out}")
     return 0
 

@@ -1,11 +1,15 @@
 """A chunked training loop that survives being killed: the whole carry (training state and
 whatever the stage accumulates, all fixed-shape arrays) is saved to a partial checkpoint at
-intervals, and a restart with the same config continues from the last save. Chunk boundaries
-do not depend on when saves happen, so a resumed run ends bit-identical to an uninterrupted one
-(on CPU)."""
+intervals, and a restart with the same config continues from the last save. SIGTERM (a
+scheduler's preemption, `timeout`) ends the loop after the chunk in flight with one more save,
+so nothing done before the signal is lost. Chunk boundaries do not depend on when saves happen,
+so a resumed run ends bit-identical to an uninterrupted one (on CPU)."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
+import threading
 import time
 from typing import Any, Callable, Optional
 
@@ -23,6 +27,26 @@ SAVE_WAIT_RATIO = 9.0
 
 def save_due(seconds_since_save: float, last_save_seconds: float, every_s: float) -> bool:
     return seconds_since_save >= max(every_s, SAVE_WAIT_RATIO * last_save_seconds)
+
+
+class Terminated(KeyboardInterrupt):
+    """A stage stopped by SIGTERM after saving its state (the CLI reports it as an
+    interruption, exit code 130)."""
+
+
+@contextlib.contextmanager
+def _sigterm_noted():
+    """Yields a function telling whether SIGTERM arrived; the previous handler comes back
+    after. Signals reach only the main thread: elsewhere SIGTERM keeps its own handling."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    received = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: received.append(signum))
+    try:
+        yield lambda: bool(received)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,15 +72,20 @@ def run_resumable(stage: str, total: int, chunk: int, carry, advance: Advance,
     if done:
         bar.note(f"resuming at {done}/{total} {unit} from {partial_dir}")
     last_save, save_seconds = time.perf_counter(), 0.0
-    while done < total:
-        n = min(chunk, total - done)
-        carry, metrics = advance(carry, done, n)
-        done += n
-        bar.update(done, **metrics)
-        if (partial_dir is not None and done < total and save_due(
-                time.perf_counter() - last_save, save_seconds, opts.checkpoint_every_s)):
-            started = time.perf_counter()
-            save_tree(partial_dir, carry, {"config_hash": config_hash, "done": done})
-            last_save = time.perf_counter()
-            save_seconds = last_save - started
+    with _sigterm_noted() as terminated:
+        while done < total:
+            n = min(chunk, total - done)
+            carry, metrics = advance(carry, done, n)
+            done += n
+            bar.update(done, **metrics)
+            stop = terminated() and done < total
+            if partial_dir is not None and done < total and (stop or save_due(
+                    time.perf_counter() - last_save, save_seconds, opts.checkpoint_every_s)):
+                started = time.perf_counter()
+                save_tree(partial_dir, carry, {"config_hash": config_hash, "done": done})
+                last_save = time.perf_counter()
+                save_seconds = last_save - started
+            if stop:
+                raise Terminated(f"{stage} stopped by SIGTERM at {done}/{total} {unit}" +
+                                 (f"; state saved to {partial_dir}" if partial_dir else ""))
     return carry

@@ -291,8 +291,9 @@ def test_test_task_data_never_reaches_training(tmp_path, smoke_run):
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
-    """SIGKILL a run in the middle of transformer training, rerun the same command: it resumes
-    from the partial checkpoint and ends with the same numbers as an uninterrupted run."""
+    """SIGKILL (then SIGTERM) a run in the middle of transformer training, rerun the same
+    command: it resumes from the partial checkpoint and ends with the same numbers as an
+    uninterrupted run."""
     import shutil
     import signal
     import time
@@ -333,6 +334,34 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
                 "test_episode_returns"):
         assert a[key] == b[key], key
+
+    # SIGTERM (preemption, `timeout`) with no periodic saves: the stage saves once more after
+    # the chunk in flight, exits 130 with one line saying where it stopped, and the rerun
+    # continues from there to the same numbers.
+    no_saves = [x if x != "0" else "100000" for x in args]
+    no_saves.remove("--quiet")
+    cache3 = fresh_cache("c3")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *no_saves, "--out",
+                             str(tmp_path / "termed"), "--cache", cache3], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:                     # progress lines of the stages
+        if line.startswith("[meta_dt] 1"):       # 1xx/1500 steps: training is under way
+            proc.send_signal(signal.SIGTERM)
+            break
+    err = proc.stderr.read().strip().splitlines()
+    assert proc.wait(timeout=300) == 130
+    assert "Traceback" not in "\n".join(err)
+    assert "stopped by SIGTERM at" in err[-1] and "state saved to" in err[-1], err[-1]
+    done_at_term = int(err[-1].split("stopped by SIGTERM at ")[1].split("/")[0])
+    assert 0 < done_at_term < 1500
+    assert not (tmp_path / "termed" / "results.json").exists()
+    resumed = _cli(*no_saves, "--out", str(tmp_path / "termed"), "--cache", cache3)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resuming at {done_at_term}/1500" in resumed.stderr
+    c = json.load(open(tmp_path / "termed" / "results.json"))
+    for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
+                "test_episode_returns"):
+        assert a[key] == c[key], key
 
 
 def test_nan_loss_stops_with_stage_and_step(capsys, tmp_path, smoke_run):
