@@ -69,14 +69,15 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
     if not all(os.path.exists(p) for p in paths.values()):
         folder = os.path.dirname(paths["medium"])
         policies_path, data_hash = policies_file(folder), stage_hash(cfg.sac, cfg.data)
+        split = env.task_split()
         if os.path.exists(policies_path):
-            policies = load_dataset_policies(policies_path, data_hash)
+            policies = load_dataset_policies(policies_path, data_hash, split)
         else:
             policies = train_dataset_policies(
-                env, env.task_split(), cfg.sac, cfg.data, progress,
+                env, split, cfg.sac, cfg.data, progress,
                 os.path.join(folder, "sac_actor_checkpoints"), checkpoint_every_s, log_dir)
-            save_dataset_policies(policies_path, policies, data_hash)
-        datasets = rollout_datasets(env, env.task_split(), cfg.sac, cfg.data, policies)
+            save_dataset_policies(policies_path, policies, data_hash, split)
+        datasets = rollout_datasets(env, split, cfg.sac, cfg.data, policies)
         for name, path in paths.items():
             save_dataset(path, datasets[name])
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)

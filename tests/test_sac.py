@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,19 +94,23 @@ def test_dataset_policies_file_round_trip_and_refusals(tmp_path):
     expert = jax.tree.map(lambda x: x + 1.0, params)
     policies = DatasetPolicies(params, expert, {"medium_checkpoint": [0, 2, 1], "sac_seconds": 1.5})
     path = str(tmp_path / "policies.npz")
-    save_dataset_policies(path, policies, "abc")
-    loaded = load_dataset_policies(path, "abc")
+    split = envs.make("point_robot").task_split()
+    save_dataset_policies(path, policies, "abc", split)
+    loaded = load_dataset_policies(path, "abc", split)
     assert loaded.summary == policies.summary
     for got, want in ((loaded.medium, params), (loaded.expert, expert)):
         assert jax.tree.structure(got) == jax.tree.structure(want)
         jax.tree.map(np.testing.assert_array_equal, got, want)
     with pytest.raises(DatasetError, match="made for config 'abc', this run has 'xyz'"):
-        load_dataset_policies(path, "xyz")
+        load_dataset_policies(path, "xyz", split)
+    other = dataclasses.replace(split, test_ids=split.test_ids[:-1])
+    with pytest.raises(DatasetError, match="made for another task split"):
+        load_dataset_policies(path, "abc", other)
     open(path, "wb").write(b"not a zip")
     with pytest.raises(DatasetError, match="cannot be read"):
-        load_dataset_policies(path, "abc")
+        load_dataset_policies(path, "abc", split)
     with pytest.raises(DatasetError, match="cannot be read"):
-        load_dataset_policies(str(tmp_path / "missing.npz"), "abc")
+        load_dataset_policies(str(tmp_path / "missing.npz"), "abc", split)
 
 
 def test_random_policy_rollout_matches_reward_formula():

@@ -119,6 +119,19 @@ def mix_episodes(medium, expert, expert_fraction: float, seed: int):
         x, order.reshape(order.shape + (1,) * (x.ndim - 2)), 1), joined)
 
 
+class _DataKeys(NamedTuple):
+    sac: jax.Array
+    score: jax.Array
+    random: jax.Array
+    medium: jax.Array
+    expert: jax.Array
+
+
+def _data_keys(seed: int) -> _DataKeys:
+    """The data seed's key of each stage (the two halves below must agree on them)."""
+    return _DataKeys(*jax.random.split(jax.random.key(seed), 5))
+
+
 class DatasetPolicies(NamedTuple):
     """What the three datasets are rolled out from: per task, the Medium and the Expert SAC
     actor (params with a leading task axis) and the record of how they were chosen (JSON-able:
@@ -136,21 +149,22 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     """SAC on every task, checkpoint scoring and the Medium selection (paper App. B.2).
     With `checkpoint_dir`, every actor checkpoint ([task, n_ckpt, ...]) is saved there and SAC
     resumes from `checkpoint_dir + ".partial"` after an interruption."""
-    k_sac, k_score, k_random, _, _ = jax.random.split(jax.random.key(data_cfg.seed), 5)
+    keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
     config_hash = stage_hash(sac_cfg, data_cfg)
     partial = checkpoint_dir + ".partial" if checkpoint_dir is not None else None
-    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, k_sac, LoopOptions(
+    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
         partial, config_hash, checkpoint_every_s, progress, log_dir))
     t_sac = time.perf_counter() - t0
     if checkpoint_dir is not None:
         save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
                                                 "save_every": sac_cfg.save_every})
         remove(partial)
-    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, k_score, data_cfg.rollout_actions)
-    r_random = random_returns(env, tasks, k_random, sac_cfg.random_episodes)
+    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, keys.score,
+                                data_cfg.rollout_actions)
+    r_random = random_returns(env, tasks, keys.random, sac_cfg.random_episodes)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
     chosen = normalised[np.arange(n_tasks), medium_ids]
@@ -175,16 +189,16 @@ def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                      policies: DatasetPolicies) -> Dict[str, OfflineDataset]:
     """The medium, expert and mixed datasets: `data_cfg.episodes_per_task` episodes of each
     task's Medium and Expert actor (one compiled program for both), Mixed drawn from them."""
-    _, _, _, k_medium, k_expert = jax.random.split(jax.random.key(data_cfg.seed), 5)
+    keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     policy = make_policy(env, sac_cfg, data_cfg.rollout_actions)
     both = jax.tree.map(lambda m, e: jnp.concatenate([m, e]), policies.medium, policies.expert)
     both_tasks = jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks)
-    keys = jnp.concatenate([jax.random.split(k_medium, n_tasks),
-                            jax.random.split(k_expert, n_tasks)])
+    both_keys = jnp.concatenate([jax.random.split(keys.medium, n_tasks),
+                                 jax.random.split(keys.expert, n_tasks)])
     traj = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
-        env, policy, p, task, k, data_cfg.episodes_per_task)))(both, both_tasks, keys)
+        env, policy, p, task, k, data_cfg.episodes_per_task)))(both, both_tasks, both_keys)
     trajectories = {"medium": jax.tree.map(lambda x: x[:n_tasks], traj),
                     "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
     trajectories["mixed"] = mix_episodes(trajectories["medium"], trajectories["expert"],
@@ -217,9 +231,10 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
 _POLICY_FORMAT = "metadt-jax dataset policies 1"
 
 
-def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str) -> None:
+def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str,
+                          split: TaskSplit) -> None:
     """One zip archive (atomic write): every actor leaf as `<medium|expert>/<param path>.npy`
-    and metadata.json with the config hash and the selection summary."""
+    and metadata.json with the config hash, the task split and the selection summary."""
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w") as archive:
             for kind in ("medium", "expert"):
@@ -229,12 +244,12 @@ def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str
                     archive.writestr(f"{kind}/{name}.npy", buffer.getvalue())
             archive.writestr("metadata.json", json.dumps(
                 {"format": _POLICY_FORMAT, "config_hash": config_hash,
-                 "summary": policies.summary}, sort_keys=True))
+                 "split": split.to_json(), "summary": policies.summary}, sort_keys=True))
 
 
-def load_dataset_policies(path: str, config_hash: str) -> DatasetPolicies:
+def load_dataset_policies(path: str, config_hash: str, split: TaskSplit) -> DatasetPolicies:
     """Reads `save_dataset_policies`' archive; raises DatasetError if it cannot be read or was
-    made for another SAC / dataset config."""
+    made for another SAC / dataset config or task split."""
     try:
         with zipfile.ZipFile(path) as archive:
             meta = json.loads(archive.read("metadata.json"))
@@ -252,5 +267,9 @@ def load_dataset_policies(path: str, config_hash: str) -> DatasetPolicies:
     if meta.get("config_hash") != config_hash:
         raise DatasetError(f"dataset policies {path} were made for config "
                            f"{meta.get('config_hash')!r}, this run has {config_hash!r}")
+    if meta.get("split") != json.loads(json.dumps(split.to_json())):
+        raise DatasetError(f"dataset policies {path} were made for another task split "
+                           f"(tasks or train/test ids) than this env's; delete the file to "
+                           f"retrain SAC")
     return DatasetPolicies(unflatten_dict(trees["medium"], sep="/"),
                            unflatten_dict(trees["expert"], sep="/"), meta["summary"])
