@@ -41,6 +41,7 @@ def test_smoke_pipeline_writes_results(smoke_run):
     assert set(results["stage_seconds"]) == {"datasets", "world_model", "meta_dt", "evaluation"}
     assert -20 * 3 < results["test_return_mean"] < 0
     assert json.load(open(os.path.join(out, "config.json")))["preset"] == "smoke"
+    assert os.listdir(os.path.join(smoke_run[1], "xla"))     # compiled programs persisted
     assert "[sac]" in proc.stderr and "[meta_dt]" in proc.stderr   # progress lines
     # CSV and TensorBoard logs of every long stage.
     for stage in ("sac", "world_model", "meta_dt"):
