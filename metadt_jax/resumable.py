@@ -78,8 +78,10 @@ def run_resumable(stage: str, total: int, chunk: int, carry, advance: Advance,
             carry, metrics = advance(carry, done, n)
             done += n
             bar.update(done, **metrics)
-            stop = terminated() and done < total
-            if partial_dir is not None and done < total and (stop or save_due(
+            # After SIGTERM the state is saved even when the stage has just finished (a
+            # restart then skips straight to the stage's end).
+            stop = terminated()
+            if partial_dir is not None and (stop or done < total and save_due(
                     time.perf_counter() - last_save, save_seconds, opts.checkpoint_every_s)):
                 started = time.perf_counter()
                 save_tree(partial_dir, carry, {"config_hash": config_hash, "done": done})

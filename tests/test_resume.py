@@ -10,7 +10,7 @@ from metadt_jax import progress
 from metadt_jax.collect.build_datasets import train_sac
 from metadt_jax.config import SACConfig, resolve
 from metadt_jax.pipeline import train_world_models
-from metadt_jax.resumable import LoopOptions, save_due
+from metadt_jax.resumable import LoopOptions, Terminated, run_resumable, save_due
 
 
 def _interrupt_after(monkeypatch, n_updates):
@@ -73,3 +73,25 @@ def test_a_slow_save_spaces_out_the_next_ones():
     assert not save_due(60.0, 10.0, 30.0) and not save_due(89.9, 10.0, 30.0)
     assert save_due(90.0, 10.0, 30.0)
     assert save_due(0.0, 0.0, 0.0)                     # --checkpoint-every 0: every chunk
+
+
+def test_sigterm_in_the_last_chunk_keeps_the_finished_stage(tmp_path):
+    """SIGTERM during a stage's final chunk: the finished state is saved and the restart
+    returns it without training again."""
+    import os
+    import signal
+    calls, handler = [], signal.getsignal(signal.SIGTERM)
+
+    def advance(carry, done, n):
+        calls.append(done)
+        if done + n == 4:
+            os.kill(os.getpid(), signal.SIGTERM)   # noted; the loop ends after this chunk
+        return {"x": carry["x"] + n}, {}
+
+    opts = LoopOptions(str(tmp_path / "stage.partial"), "h", 1e9, progress=False)
+    with pytest.raises(Terminated, match="stopped by SIGTERM at 4/4 steps; state saved"):
+        run_resumable("stage", 4, 2, {"x": jnp.zeros(())}, advance, opts)
+    assert calls == [0, 2]
+    assert float(run_resumable("stage", 4, 2, {"x": jnp.zeros(())}, advance, opts)["x"]) == 4.0
+    assert calls == [0, 2]                          # nothing ran again
+    assert signal.getsignal(signal.SIGTERM) is handler   # restored
