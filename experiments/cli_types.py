@@ -27,6 +27,13 @@ def positive_int_list(text: str) -> tuple:
             f"must be comma-separated integers >= 1; got {text!r}") from None
 
 
+def choice(text: str, valid, kind: str) -> str:
+    """One name of `valid`."""
+    if text not in valid:
+        raise argparse.ArgumentTypeError(f"unknown {kind} {text!r}; valid: {', '.join(valid)}")
+    return text
+
+
 def choice_list(text: str, valid, kind: str) -> tuple:
     """Comma-separated names, each one of `valid`."""
     names = tuple(text.split(","))
@@ -46,16 +53,10 @@ def mjx_env_list(text: str) -> tuple:
 def mjx_env(text: str) -> str:
     """One MJX env name."""
     from envs import MJX_ENVS
-    if text not in MJX_ENVS:
-        raise argparse.ArgumentTypeError(f"unknown MJX env {text!r}; valid: "
-                                         f"{', '.join(MJX_ENVS)}")
-    return text
+    return choice(text, MJX_ENVS, "MJX env")
 
 
 def env_name(text: str) -> str:
     """One registered env name."""
     from envs import registered_names
-    if text not in registered_names():
-        raise argparse.ArgumentTypeError(f"unknown env {text!r}; valid: "
-                                         f"{', '.join(registered_names())}")
-    return text
+    return choice(text, registered_names(), "env")

@@ -9,7 +9,7 @@ import pytest
 
 from experiments.run import main
 from metadt_jax.config import resolve
-from metadt_jax.pipeline import dataset_path, policies_file
+from metadt_jax.pipeline import dataset_path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -164,17 +164,20 @@ def test_out_under_a_file(capsys, tmp_path):
                              str(f / "run"), "--cache", str(tmp_path / "c")], "lies under the file")
 
 
-def _seed_cache_with(tmp_path, smoke_run, content_fn):
+def _seed_cache_with(tmp_path, smoke_run, content_fn, files=("medium.npz", "expert.npz",
+                                                         "mixed.npz")):
+    """A fresh cache holding `files` of the smoke run's dataset folder, the first one passed
+    through content_fn; returns its path."""
     _, cache, _, _ = smoke_run
     cfg = resolve("point_robot", "smoke")
-    bad_cache = tmp_path / "cache"
-    for t in ("medium", "expert", "mixed"):
-        src = dataset_path(cache, cfg, t)
-        dst = dataset_path(str(bad_cache), cfg, t)
-        os.makedirs(os.path.dirname(dst), exist_ok=True)
-        data = open(src, "rb").read()
-        open(dst, "wb").write(content_fn(data) if t == "medium" else data)
-    return str(bad_cache)
+    src_dir = os.path.dirname(dataset_path(cache, cfg, "medium"))
+    new_cache = str(tmp_path / "cache")
+    dst_dir = os.path.dirname(dataset_path(new_cache, cfg, "medium"))
+    os.makedirs(dst_dir)
+    for i, name in enumerate(files):
+        data = open(os.path.join(src_dir, name), "rb").read()
+        open(os.path.join(dst_dir, name), "wb").write(content_fn(data) if i == 0 else data)
+    return new_cache
 
 
 def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
@@ -185,19 +188,6 @@ def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
     assert not out.exists()
 
 
-def _cache_with_policies_only(tmp_path, smoke_run, content_fn=lambda b: b):
-    """A fresh cache holding the smoke run's dataset policies file (through content_fn) and
-    no dataset."""
-    _, cache, _, _ = smoke_run
-    cfg = resolve("point_robot", "smoke")
-    src = policies_file(os.path.dirname(dataset_path(cache, cfg, "medium")))
-    new_cache = str(tmp_path / "cache")
-    dst = policies_file(os.path.dirname(dataset_path(new_cache, cfg, "medium")))
-    os.makedirs(os.path.dirname(dst))
-    open(dst, "wb").write(content_fn(open(src, "rb").read()))
-    return cfg, cache, new_cache
-
-
 def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, monkeypatch):
     """The policies file (each task's Medium and Expert actor) is all a cache needs: the three
     datasets come back bit-identical, metadata included, without SAC."""
@@ -205,7 +195,9 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
     from metadt_jax import pipeline
     from metadt_jax.data.dataset import load_dataset
 
-    cfg, cache, new_cache = _cache_with_policies_only(tmp_path, smoke_run)
+    _, cache, _, _ = smoke_run
+    cfg = resolve("point_robot", "smoke")
+    new_cache = _seed_cache_with(tmp_path, smoke_run, lambda b: b, files=("policies.npz",))
 
     def no_sac(*args, **kwargs):
         raise AssertionError("SAC ran although the policies file was there")
@@ -221,7 +213,8 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
 
 
 def test_corrupt_policies_file(capsys, tmp_path, smoke_run):
-    _, _, new_cache = _cache_with_policies_only(tmp_path, smoke_run, lambda b: b[: len(b) // 2])
+    new_cache = _seed_cache_with(tmp_path, smoke_run, lambda b: b[: len(b) // 2],
+                                 files=("policies.npz",))
     out = tmp_path / "out"
     _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
                              "--cache", new_cache], "dataset policies")
