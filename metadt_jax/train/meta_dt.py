@@ -13,6 +13,7 @@ from typing import Callable, Dict, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from metadt_jax.config import MetaDTConfig, WorldModelConfig
 from metadt_jax.data.sampling import (Normalizer, all_contexts, future_reward_histograms,
@@ -20,6 +21,7 @@ from metadt_jax.data.sampling import (Normalizer, all_contexts, future_reward_hi
                                       window_indices)
 from metadt_jax.models.transformer import MetaDecisionTransformer, Segment
 from metadt_jax.prompt import prompt_window_sums, select_prompt_start
+from metadt_jax.train.flat import FlatLayout, flat_layout
 
 
 class DTData(NamedTuple):
@@ -32,11 +34,18 @@ class DTData(NamedTuple):
     demo_sums: jax.Array    # [task, n_demo, T - k + 1] world-model error of each prompt window
 
 
-class DTTrainState(NamedTuple):
-    params: dict
-    opt_state: optax.OptState
+@struct.dataclass
+class DTTrainState:
+    flat_params: jax.Array     # [P]: every parameter in one vector (metadt_jax/train/flat.py)
+    opt_state: optax.OptState  # AdamW moments of flat_params, [P] each
     key: jax.Array
     step: jax.Array
+    layout: FlatLayout = struct.field(pytree_node=False)
+
+    @property
+    def params(self) -> dict:
+        """The transformer's parameter pytree (flax variables)."""
+        return self.layout.unravel(self.flat_params)
 
 
 def encode_episodes(wm, wm_params, wm_cfg: WorldModelConfig, obs, actions, rewards, next_obs):
@@ -136,6 +145,9 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
     model = make_transformer(cfg, act_dim, horizon)
     tx = make_optimizer(cfg)
     K, k = cfg.seq_len, cfg.prompt_len
+    main0, prompt0 = dummy_inputs(cfg, obs_dim, act_dim, latent_dim)
+    init_params = lambda key: model.init(key, main0, prompt0 if cfg.use_prompt else None)
+    layout = flat_layout(jax.eval_shape(init_params, jax.random.key(0)))
 
     def sample_one(data: DTData, key, use_prompt_now):
         k_task, k_ep, k_t, k_demo, k_start, k_drop = jax.random.split(key, 6)
@@ -153,7 +165,8 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
         prompt_on = (jax.random.uniform(k_drop) >= cfg.prompt_dropout) & use_prompt_now
         return main, prompt, prompt_on.astype(jnp.float32)
 
-    def loss_fn(params, data: DTData, key, step):
+    def loss_fn(flat_params, data: DTData, key, step):
+        params = layout.unravel(flat_params)
         k_batch, k_dropout = jax.random.split(key)
         use_prompt_now = step >= cfg.no_prompt_steps
         main, prompt, prompt_on = split_batch(jax.vmap(
@@ -167,17 +180,18 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
 
     def init(key) -> DTTrainState:
         k_init, k_run = jax.random.split(key)
-        main, prompt = dummy_inputs(cfg, obs_dim, act_dim, latent_dim)
-        params = model.init(k_init, main, prompt if cfg.use_prompt else None)
-        return DTTrainState(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
+        flat_params = layout.ravel(init_params(k_init))
+        return DTTrainState(flat_params, tx.init(flat_params), k_run, jnp.zeros((), jnp.int32),
+                            layout)
 
     def run(state: DTTrainState, data: DTData, n_steps: int):
         def train_step(state, _):
             key, k_loss = jax.random.split(state.key)
-            loss, grads = jax.value_and_grad(loss_fn)(state.params, data, k_loss, state.step)
-            updates, opt_state = tx.update(grads, state.opt_state, state.params)
-            return DTTrainState(optax.apply_updates(state.params, updates), opt_state, key,
-                                state.step + 1), loss
+            loss, grads = jax.value_and_grad(loss_fn)(state.flat_params, data, k_loss,
+                                                      state.step)
+            updates, opt_state = tx.update(grads, state.opt_state, state.flat_params)
+            return DTTrainState(state.flat_params + updates, opt_state, key, state.step + 1,
+                                layout), loss
 
         state, losses = jax.lax.scan(train_step, state, None, n_steps)
         return state, losses.mean()
