@@ -69,6 +69,10 @@ def test_training_lowers_loss_and_scan_matches_loop():
     run = jax.jit(trainer.run, static_argnums=2)
     trained, _ = run(state, data, 200)
     assert float(trainer.valid_loss(trained.params, data, indices)) < before
+    # The normaliser's statistics share the flat parameter vector but are never trained.
+    for x, y in zip(jax.tree.leaves(trained.params["normalizer"]),
+                    jax.tree.leaves(state.params["normalizer"])):
+        np.testing.assert_array_equal(x, y)
     # One scan of 4 steps equals 4 scans of 1 step (the same pure step, the same keys).
     a, _ = run(state, data, 4)
     b = state

@@ -63,8 +63,10 @@ class SelfAttention(nn.Module):
     def __call__(self, x, mask, deterministic):
         n, d = x.shape
         hd = d // self.n_heads
-        qkv = nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x).reshape(n, 3, self.n_heads, hd)
-        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]                    # [n, heads, hd]
+        qkv = nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x)
+        # One split, not three slices: its gradient is one concatenate instead of three
+        # zero-pads summed (one kernel less per pad on a GPU).
+        q, k, v = (t.reshape(n, self.n_heads, hd) for t in jnp.split(qkv, 3, -1))  # [n, h, hd]
         logits = jnp.einsum("qhd,khd->hqk", q, k).astype(jnp.float32) / jnp.sqrt(hd)
         logits = jnp.where(mask[None], logits, _MASKED)              # softmax in float32
         weights = nn.Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)

@@ -14,19 +14,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import struct
 
 from metadt_jax.config import WorldModelConfig
 from metadt_jax.data.sampling import context_window
 from metadt_jax.models.world_model import WorldModel, prediction_error, with_statistics
+from metadt_jax.train.flat import FlatLayout, flat_layout
 
 VALID_SAMPLES = 8192
 
 
-class WMTrainState(NamedTuple):
-    params: dict
-    opt_state: optax.OptState
+@struct.dataclass
+class WMTrainState:
+    flat_params: jax.Array     # [P]: every variable in one vector (metadt_jax/train/flat.py)
+    opt_state: optax.OptState  # Adam moments of flat_params, [P] each
     key: jax.Array
     step: jax.Array
+    layout: FlatLayout = struct.field(pytree_node=False)
+
+    @property
+    def params(self) -> dict:
+        """The world model's flax variables (the normaliser collection included)."""
+        return self.layout.unravel(self.flat_params)
 
 
 def make_world_model(cfg: WorldModelConfig, obs_dim: int) -> WorldModel:
@@ -72,7 +81,12 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
         ctx, obs, act, rew, nxt = _transition_batch(data, 0, 0, 0, cfg.context_horizon)
         params = with_statistics(cfg, model.init(k_init, ctx, obs, act, nxt),
                                  data["observations"], data["rewards"])
-        return WMTrainState(params, tx.init(params), k_run, jnp.zeros((), jnp.int32))
+        # The normaliser's statistics ride along in the vector: they reach the loss through
+        # stop_gradient, so their gradient and Adam update are exactly zero.
+        layout = flat_layout(params)
+        flat_params = layout.ravel(params)
+        return WMTrainState(flat_params, tx.init(flat_params), k_run, jnp.zeros((), jnp.int32),
+                            layout)
 
     def run(state: WMTrainState, data, n_steps: int):
         """n_steps of Alg. 1 in one lax.scan; returns (state, mean loss)."""
@@ -86,10 +100,11 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
                    jax.random.randint(k_ep, (b,), 0, n_fit),
                    jax.random.randint(k_t, (b,), 0, horizon))
             batch = split_batch(sample_transitions(data, *ids))
-            loss, grads = jax.value_and_grad(loss_fn)(state.params, batch)
-            updates, opt_state = tx.update(grads, state.opt_state, state.params)
-            return WMTrainState(optax.apply_updates(state.params, updates), opt_state, key,
-                                state.step + 1), loss
+            loss, grads = jax.value_and_grad(
+                lambda flat: loss_fn(state.layout.unravel(flat), batch))(state.flat_params)
+            updates, opt_state = tx.update(grads, state.opt_state, state.flat_params)
+            return WMTrainState(state.flat_params + updates, opt_state, key, state.step + 1,
+                                state.layout), loss
 
         state, losses = jax.lax.scan(train_step, state, None, n_steps)
         return state, losses.mean()
