@@ -125,7 +125,7 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
                   donate_argnums=0)
     valid = jax.jit(jax.vmap(trainer.valid_loss, in_axes=(0, None, None)))
     indices = trainer.valid_indices(train_data)
-    best_params = jax.tree.map(jnp.copy, state.params)   # `run` donates state.params
+    best_params = state.params   # new arrays unravelled from the flat vector `run` donates
     best_loss = jnp.full(len(seeds), jnp.inf)
 
     def advance(carry, done, n):
