@@ -9,11 +9,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
 from envs.base import Env
 from metadt_jax.config import ROLLOUT_ACTIONS, SACConfig
-from metadt_jax.train.flat import FlatLayout, flat_layout
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -74,22 +72,12 @@ class Buffer(NamedTuple):
     next_obs: jax.Array   # [capacity, obs_dim]
 
 
-@struct.dataclass
-class Agent:
-    """One task's networks, each held as one flat vector (metadt_jax/train/flat.py: Adam and
-    the target update are then one fused kernel per network instead of several per leaf)."""
-    actor_flat: jax.Array           # [P_actor]
-    critic_flat: jax.Array          # [P_critic]
-    target_critic_flat: jax.Array   # [P_critic]
+class Agent(NamedTuple):
+    actor: dict
+    critic: dict
+    target_critic: dict
     actor_opt: optax.OptState
     critic_opt: optax.OptState
-    actor_layout: FlatLayout = struct.field(pytree_node=False)
-    critic_layout: FlatLayout = struct.field(pytree_node=False)
-
-    @property
-    def actor(self) -> dict:
-        """The actor's flax variables (leading axes of the flat vector kept)."""
-        return self.actor_layout.unravel(self.actor_flat)
 
 
 class CheckpointLayout(NamedTuple):
@@ -129,41 +117,33 @@ def make_sac(env: Env, cfg: SACConfig):
     actor_tx, critic_tx = optax.adam(cfg.lr), optax.adam(cfg.lr)
     scale = env.action_high
 
-    dummy_obs, dummy_act = jnp.zeros(env.obs_dim), jnp.zeros(env.act_dim)
-    init_actor = lambda key: actor.init(key, dummy_obs)
-    init_critic = lambda key: critic.init(key, dummy_obs, dummy_act)
-    actor_layout = flat_layout(jax.eval_shape(init_actor, jax.random.key(0)))
-    critic_layout = flat_layout(jax.eval_shape(init_critic, jax.random.key(0)))
-
     def update(agent: Agent, batch: Buffer, key):
         k_next, k_pi = jax.random.split(key)
         # Critic: y = r + gamma (min Q'(s', a') - alpha log pi(a'|s')); fixed horizons never
         # terminate, so the target always bootstraps.
         next_a, next_logp = sample_action(actor, agent.actor, batch.next_obs, k_next, scale)
-        tq1, tq2 = critic.apply(critic_layout.unravel(agent.target_critic_flat), batch.next_obs,
-                                next_a / scale)
+        tq1, tq2 = critic.apply(agent.target_critic, batch.next_obs, next_a / scale)
         target = batch.rewards + cfg.gamma * (jnp.minimum(tq1, tq2) - cfg.alpha * next_logp)
         target = jax.lax.stop_gradient(target)
 
-        def critic_loss(flat):
-            q1, q2 = critic.apply(critic_layout.unravel(flat), batch.obs, batch.actions / scale)
+        def critic_loss(p):
+            q1, q2 = critic.apply(p, batch.obs, batch.actions / scale)
             return jnp.mean(jnp.square(q1 - target) + jnp.square(q2 - target))
 
-        c_grads = jax.grad(critic_loss)(agent.critic_flat)
+        c_grads = jax.grad(critic_loss)(agent.critic)
         c_updates, critic_opt = critic_tx.update(c_grads, agent.critic_opt)
-        critic_flat = agent.critic_flat + c_updates
-        critic_params = critic_layout.unravel(critic_flat)
+        critic_params = optax.apply_updates(agent.critic, c_updates)
 
-        def actor_loss(flat):
-            a, logp = sample_action(actor, actor_layout.unravel(flat), batch.obs, k_pi, scale)
+        def actor_loss(p):
+            a, logp = sample_action(actor, p, batch.obs, k_pi, scale)
             q1, q2 = critic.apply(critic_params, batch.obs, a / scale)
             return jnp.mean(cfg.alpha * logp - jnp.minimum(q1, q2))
 
-        a_grads = jax.grad(actor_loss)(agent.actor_flat)
+        a_grads = jax.grad(actor_loss)(agent.actor)
         a_updates, actor_opt = actor_tx.update(a_grads, agent.actor_opt)
-        target_flat = optax.incremental_update(critic_flat, agent.target_critic_flat, cfg.tau)
-        return Agent(agent.actor_flat + a_updates, critic_flat, target_flat, actor_opt,
-                     critic_opt, actor_layout, critic_layout)
+        target_critic = optax.incremental_update(critic_params, agent.target_critic, cfg.tau)
+        return Agent(optax.apply_updates(agent.actor, a_updates), critic_params, target_critic,
+                     actor_opt, critic_opt)
 
     n_envs, n_updates, horizon = cfg.envs_per_task, cfg.updates_per_iteration, env.episode_len
     layout = checkpoint_layout(cfg, horizon)
@@ -177,10 +157,11 @@ def make_sac(env: Env, cfg: SACConfig):
 
     def init(key, task) -> Carry:
         k_actor, k_critic, k_run = jax.random.split(key, 3)
-        actor_flat = actor_layout.ravel(init_actor(k_actor))
-        critic_flat = critic_layout.ravel(init_critic(k_critic))
-        agent = Agent(actor_flat, critic_flat, critic_flat, actor_tx.init(actor_flat),
-                      critic_tx.init(critic_flat), actor_layout, critic_layout)
+        dummy_obs, dummy_act = jnp.zeros(env.obs_dim), jnp.zeros(env.act_dim)
+        actor_params = actor.init(k_actor, dummy_obs)
+        critic_params = critic.init(k_critic, dummy_obs, dummy_act)
+        agent = Agent(actor_params, critic_params, critic_params, actor_tx.init(actor_params),
+                      critic_tx.init(critic_params))
         n = cfg.total_steps
         buffer = Buffer(jnp.zeros((n, env.obs_dim)), jnp.zeros((n, env.act_dim)), jnp.zeros(n),
                         jnp.zeros((n, env.obs_dim)))
