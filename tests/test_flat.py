@@ -22,7 +22,7 @@ def test_layout_order_and_round_trip():
     flat = layout.ravel(tree)
     # jax.tree.leaves order (sorted dict keys): a.k (6), a.s (1), b (3).
     np.testing.assert_array_equal(flat, [10, 11, 12, 13, 14, 15, 7, 0, 1, 2])
-    assert layout.size == 10 and layout.shapes == ((2, 3), (), (3,))
+    assert layout.shapes == ((2, 3), (), (3,))
     back = layout.unravel(flat)
     assert jax.tree.structure(back) == jax.tree.structure(tree)
     for x, y in zip(jax.tree.leaves(back), jax.tree.leaves(tree)):

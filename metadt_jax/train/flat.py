@@ -25,16 +25,10 @@ class FlatLayout:
     """Where each leaf of a parameter pytree lives in the flat vector (static, hashable)."""
     treedef: Any
     shapes: Tuple[Tuple[int, ...], ...]
-    dtype: Any
-
-    @property
-    def size(self) -> int:
-        return sum(math.prod(s) for s in self.shapes)
 
     def ravel(self, tree) -> jax.Array:
         """pytree of this layout -> [P] (leaf order of jax.tree.leaves)."""
-        leaves = jax.tree.leaves(tree)
-        return jnp.concatenate([jnp.ravel(x).astype(self.dtype) for x in leaves])
+        return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
 
     def unravel(self, flat: jax.Array):
         """[..., P] -> pytree of [..., *leaf shape] (leading axes: e.g. stacked seeds).
@@ -46,9 +40,10 @@ class FlatLayout:
 
 
 def flat_layout(tree) -> FlatLayout:
-    """The layout of a pytree of arrays or jax.ShapeDtypeStructs (one floating dtype)."""
+    """The layout of a pytree of arrays or jax.ShapeDtypeStructs. One dtype only, so that
+    `ravel` never promotes a leaf."""
     leaves, treedef = jax.tree.flatten(tree)
     dtypes = {jnp.dtype(x.dtype) for x in leaves}
     if len(dtypes) != 1:
         raise ValueError(f"flat parameters need one dtype, got {sorted(map(str, dtypes))}")
-    return FlatLayout(treedef, tuple(tuple(x.shape) for x in leaves), dtypes.pop())
+    return FlatLayout(treedef, tuple(tuple(x.shape) for x in leaves))
