@@ -7,7 +7,7 @@ import optax
 import pytest
 
 from metadt_jax.config import MetaDTConfig
-from metadt_jax.train.flat import flat_layout
+from metadt_jax.train.flat import FlatTrainState, flat_layout
 from metadt_jax.train.meta_dt import make_optimizer
 
 
@@ -47,7 +47,7 @@ def test_gradient_of_unravel_is_the_flat_gradient():
 
 def test_flat_adamw_steps_match_the_pytree_optimizer():
     """Meta-DT's optimizer (clip by global norm, warm-up AdamW) for 5 steps on a pytree and on
-    its flat vector: the same parameters up to float error."""
+    its flat vector (FlatTrainState.apply_gradients): the same parameters up to float error."""
     cfg = MetaDTConfig(lr=1e-2, warmup_steps=3, grad_clip=0.5, weight_decay=1e-2)
     tx = make_optimizer(cfg)
     tree = _tree()
@@ -55,14 +55,14 @@ def test_flat_adamw_steps_match_the_pytree_optimizer():
     loss = lambda t: jnp.sum(jnp.sin(t["a"]["k"])) + t["a"]["s"] ** 2 + jnp.sum(t["b"] ** 3)
 
     p_tree, s_tree = tree, tx.init(tree)
-    p_flat = layout.ravel(tree)
-    s_flat = tx.init(p_flat)
+    state = FlatTrainState.create(tree, tx, jax.random.key(0))
     for _ in range(5):
         u, s_tree = tx.update(jax.grad(loss)(p_tree), s_tree, p_tree)
         p_tree = optax.apply_updates(p_tree, u)
-        u, s_flat = tx.update(jax.grad(lambda f: loss(layout.unravel(f)))(p_flat), s_flat,
-                              p_flat)
-        p_flat = p_flat + u
+        grads = jax.grad(lambda f: loss(layout.unravel(f)))(state.flat_params)
+        state = state.apply_gradients(tx, grads, state.key)
+    p_flat = state.flat_params
+    assert int(state.step) == 5
     np.testing.assert_allclose(p_flat, layout.ravel(p_tree), rtol=1e-6, atol=1e-6)
     assert np.abs(p_flat - layout.ravel(tree)).max() > 1e-3   # the steps did move them
 

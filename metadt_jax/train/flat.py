@@ -18,6 +18,8 @@ from typing import Any, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
+from flax import struct
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,3 +49,31 @@ def flat_layout(tree) -> FlatLayout:
     if len(dtypes) != 1:
         raise ValueError(f"flat parameters need one dtype, got {sorted(map(str, dtypes))}")
     return FlatLayout(treedef, tuple(tuple(x.shape) for x in leaves))
+
+
+@struct.dataclass
+class FlatTrainState:
+    """A trainer's state (Meta-DT, world model) with its parameters as one vector."""
+    flat_params: jax.Array     # [P]
+    opt_state: optax.OptState  # the optimizer's state of flat_params ([P] moments)
+    key: jax.Array
+    step: jax.Array
+    layout: FlatLayout = struct.field(pytree_node=False)
+
+    @classmethod
+    def create(cls, params, tx: optax.GradientTransformation, key) -> "FlatTrainState":
+        layout = flat_layout(params)
+        flat = layout.ravel(params)
+        return cls(flat, tx.init(flat), key, jnp.zeros((), jnp.int32), layout)
+
+    @property
+    def params(self):
+        """The parameter pytree (flax variables)."""
+        return self.layout.unravel(self.flat_params)
+
+    def apply_gradients(self, tx: optax.GradientTransformation, grads: jax.Array,
+                        key) -> "FlatTrainState":
+        """One optimizer step from the gradient [P] of flat_params; `key` replaces the key."""
+        updates, opt_state = tx.update(grads, self.opt_state, self.flat_params)
+        return self.replace(flat_params=self.flat_params + updates, opt_state=opt_state,
+                            key=key, step=self.step + 1)

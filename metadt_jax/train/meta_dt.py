@@ -13,7 +13,6 @@ from typing import Callable, Dict, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 
 from metadt_jax.config import MetaDTConfig, WorldModelConfig
 from metadt_jax.data.sampling import (Normalizer, all_contexts, future_reward_histograms,
@@ -21,7 +20,7 @@ from metadt_jax.data.sampling import (Normalizer, all_contexts, future_reward_hi
                                       window_indices)
 from metadt_jax.models.transformer import MetaDecisionTransformer, Segment
 from metadt_jax.prompt import prompt_window_sums, select_prompt_start
-from metadt_jax.train.flat import FlatLayout, flat_layout
+from metadt_jax.train.flat import FlatTrainState, flat_layout
 
 
 class DTData(NamedTuple):
@@ -32,20 +31,6 @@ class DTData(NamedTuple):
     z: jax.Array            # [task, episode, T, latent] (zeros without context)
     demo_ids: jax.Array     # [task, n_demo] top-return episodes (D_demo, Alg. 2 line 1-2)
     demo_sums: jax.Array    # [task, n_demo, T - k + 1] world-model error of each prompt window
-
-
-@struct.dataclass
-class DTTrainState:
-    flat_params: jax.Array     # [P]: every parameter in one vector (metadt_jax/train/flat.py)
-    opt_state: optax.OptState  # AdamW moments of flat_params, [P] each
-    key: jax.Array
-    step: jax.Array
-    layout: FlatLayout = struct.field(pytree_node=False)
-
-    @property
-    def params(self) -> dict:
-        """The transformer's parameter pytree (flax variables)."""
-        return self.layout.unravel(self.flat_params)
 
 
 def encode_episodes(wm, wm_params, wm_cfg: WorldModelConfig, obs, actions, rewards, next_obs):
@@ -178,20 +163,16 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
                                split_batch(jax.random.split(k_dropout, cfg.batch_size)))
         return masked_action_mse(pred, main.actions, main.mask)
 
-    def init(key) -> DTTrainState:
+    def init(key) -> FlatTrainState:
         k_init, k_run = jax.random.split(key)
-        flat_params = layout.ravel(init_params(k_init))
-        return DTTrainState(flat_params, tx.init(flat_params), k_run, jnp.zeros((), jnp.int32),
-                            layout)
+        return FlatTrainState.create(init_params(k_init), tx, k_run)
 
-    def run(state: DTTrainState, data: DTData, n_steps: int):
+    def run(state: FlatTrainState, data: DTData, n_steps: int):
         def train_step(state, _):
             key, k_loss = jax.random.split(state.key)
             loss, grads = jax.value_and_grad(loss_fn)(state.flat_params, data, k_loss,
                                                       state.step)
-            updates, opt_state = tx.update(grads, state.opt_state, state.flat_params)
-            return DTTrainState(state.flat_params + updates, opt_state, key, state.step + 1,
-                                layout), loss
+            return state.apply_gradients(tx, grads, key), loss
 
         state, losses = jax.lax.scan(train_step, state, None, n_steps)
         return state, losses.mean()

@@ -14,28 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 
 from metadt_jax.config import WorldModelConfig
 from metadt_jax.data.sampling import context_window
 from metadt_jax.models.world_model import WorldModel, prediction_error, with_statistics
-from metadt_jax.train.flat import FlatLayout, flat_layout
+from metadt_jax.train.flat import FlatTrainState
 
 VALID_SAMPLES = 8192
-
-
-@struct.dataclass
-class WMTrainState:
-    flat_params: jax.Array     # [P]: every variable in one vector (metadt_jax/train/flat.py)
-    opt_state: optax.OptState  # Adam moments of flat_params, [P] each
-    key: jax.Array
-    step: jax.Array
-    layout: FlatLayout = struct.field(pytree_node=False)
-
-    @property
-    def params(self) -> dict:
-        """The world model's flax variables (the normaliser collection included)."""
-        return self.layout.unravel(self.flat_params)
 
 
 def make_world_model(cfg: WorldModelConfig, obs_dim: int) -> WorldModel:
@@ -76,24 +61,21 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
         pred = model.apply(params, ctx, obs, act, nxt)
         return jnp.mean(prediction_error(cfg, pred, rew, nxt))
 
-    def init(key, data) -> WMTrainState:
+    def init(key, data) -> FlatTrainState:
         k_init, k_run = jax.random.split(key)
         ctx, obs, act, rew, nxt = _transition_batch(data, 0, 0, 0, cfg.context_horizon)
         params = with_statistics(cfg, model.init(k_init, ctx, obs, act, nxt),
                                  data["observations"], data["rewards"])
         # The normaliser's statistics ride along in the vector: they reach the loss through
         # stop_gradient, so their gradient and Adam update are exactly zero.
-        layout = flat_layout(params)
-        flat_params = layout.ravel(params)
-        return WMTrainState(flat_params, tx.init(flat_params), k_run, jnp.zeros((), jnp.int32),
-                            layout)
+        return FlatTrainState.create(params, tx, k_run)
 
-    def run(state: WMTrainState, data, n_steps: int):
+    def run(state: FlatTrainState, data, n_steps: int):
         """n_steps of Alg. 1 in one lax.scan; returns (state, mean loss)."""
         n_tasks, _, horizon = data["rewards"].shape
         n_fit, _ = split_sizes(data)
 
-        def train_step(state: WMTrainState, _):
+        def train_step(state: FlatTrainState, _):
             key, k_task, k_ep, k_t = jax.random.split(state.key, 4)
             b = cfg.batch_size
             ids = (jax.random.randint(k_task, (b,), 0, n_tasks),
@@ -102,9 +84,7 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
             batch = split_batch(sample_transitions(data, *ids))
             loss, grads = jax.value_and_grad(
                 lambda flat: loss_fn(state.layout.unravel(flat), batch))(state.flat_params)
-            updates, opt_state = tx.update(grads, state.opt_state, state.flat_params)
-            return WMTrainState(state.flat_params + updates, opt_state, key, state.step + 1,
-                                state.layout), loss
+            return state.apply_gradients(tx, grads, key), loss
 
         state, losses = jax.lax.scan(train_step, state, None, n_steps)
         return state, losses.mean()
@@ -128,7 +108,7 @@ def make_world_model_train(cfg: WorldModelConfig, obs_dim: int,
 
 class WMTrainer(NamedTuple):
     model: WorldModel
-    init: Callable        # (key, data) -> WMTrainState
+    init: Callable        # (key, data) -> FlatTrainState
     run: Callable         # (state, data, n_steps) -> (state, mean loss)
     valid_indices: Callable  # (data) -> fixed held-out (task, episode, t) indices
     valid_loss: Callable  # (params, data, indices) -> loss
