@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -29,6 +30,7 @@ import numpy as np
 
 from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
                                    positive_int, positive_int_list)
+from metadt_jax.pipeline import use_concurrent_gpu_schedule
 
 OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
 
@@ -261,10 +263,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     what = set(args.what)
     rows = []
+    # Timed as the entry points run (XLA_FLAGS choosing a scheduling mode override it).
+    use_concurrent_gpu_schedule()
 
     def emit(new_rows):
         for row in new_rows:
-            row.update(device=_device(), peak_memory_mb=_peak_memory_mb())
+            row.update(device=_device(), peak_memory_mb=_peak_memory_mb(),
+                       xla_flags=os.environ.get("XLA_FLAGS", ""))
             line = json.dumps(row)
             print(line, flush=True)
             if args.out:

@@ -120,8 +120,9 @@ def main(argv=None) -> int:
             return 0
         out = args.out or os.path.join(
             "runs", f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed{cfg.seed}")
-        from metadt_jax.pipeline import run, use_compilation_cache
+        from metadt_jax.pipeline import run, use_compilation_cache, use_concurrent_gpu_schedule
         use_compilation_cache(args.cache)
+        use_concurrent_gpu_schedule()
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
                       checkpoint_every_s=checkpoint_every, devices=devices)
     except (Exception, KeyboardInterrupt) as err:

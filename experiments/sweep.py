@@ -107,9 +107,11 @@ def main(argv=None) -> int:
         if args.study:
             STUDIES.check(args.study)
         cells = plan(args, parse_overrides(args.set))
-        from metadt_jax.pipeline import check_output_dir, run, use_compilation_cache
+        from metadt_jax.pipeline import (check_output_dir, run, use_compilation_cache,
+                                         use_concurrent_gpu_schedule)
         check_output_dir(args.out)
         use_compilation_cache(args.cache)
+        use_concurrent_gpu_schedule()
         states = {}
         for cell, cfg in cells:
             path = cell.path(args.out)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 import time
 from typing import Callable, Dict, List, Optional
 
@@ -63,6 +64,23 @@ def use_compilation_cache(cache: str) -> None:
         jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.abspath(cache), "xla"))
 
 
+# Independent kernels of one CUDA graph (a training step's weight and input gradients, say) run
+# concurrently instead of in program order. The trainers' steps are hundreds of kernels of a
+# few microseconds each, so this is their largest single gain: Meta-DT at the paper's
+# Cheetah-Vel shapes, one seed, 917 -> 1,067 steps/s, five seeds 298.5 -> 325.5 (one H200,
+# same program, same losses up to float error; experiments/results/bench_h100/README.md).
+CONCURRENT_GPU_SCHEDULE = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+
+
+def use_concurrent_gpu_schedule() -> None:
+    """Adds CONCURRENT_GPU_SCHEDULE to XLA_FLAGS unless they already choose a scheduling mode
+    (set --xla_gpu_command_buffer_scheduling_mode=LHS or SERIALIZE there to opt out). For the
+    entry points, before the first computation; CPU ignores the flag."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if CONCURRENT_GPU_SCHEDULE.split("=")[0] not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_GPU_SCHEDULE}".strip()
+
+
 def dataset_path(cache: str, cfg: RunConfig, dataset_type: str) -> str:
     return os.path.join(cache, "datasets", f"{cfg.env}-{stage_hash(cfg.sac, cfg.data)}",
                         f"{dataset_type}.npz")
@@ -80,17 +98,31 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
         folder = os.path.dirname(paths["medium"])
         policies_path, data_hash = policies_file(folder), stage_hash(cfg.sac, cfg.data)
         split = env.task_split()
-        if os.path.exists(policies_path):
-            policies = load_dataset_policies(policies_path, data_hash, split)
-        else:
+        trained = not os.path.exists(policies_path)
+        if trained:
             policies = train_dataset_policies(
                 env, split, cfg.sac, cfg.data, progress,
                 os.path.join(folder, "sac_actor_checkpoints"), checkpoint_every_s, log_dir)
             save_dataset_policies(policies_path, policies, data_hash, split)
+        else:
+            policies = load_dataset_policies(policies_path, data_hash, split)
+        t0 = time.perf_counter()
         datasets = rollout_datasets(env, split, cfg.sac, cfg.data, policies)
+        t_rollouts, t0 = time.perf_counter() - t0, time.perf_counter()
         for name, path in paths.items():
             save_dataset(path, datasets[name])
+        if progress:
+            source = _sac_parts(policies.summary) if trained else f"policies from {policies_path}"
+            print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
+                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
+
+
+def _sac_parts(summary: dict) -> str:
+    """SAC's part of the data stage's time (train_dataset_policies' record)."""
+    parts = summary.get("after_sac_seconds", {})
+    return ", ".join([f"SAC {summary['sac_seconds']:.1f} s"] +
+                     [f"{k.replace('_', ' ')} {v:.1f} s" for k, v in parts.items()])
 
 
 def policies_file(dataset_folder: str) -> str:

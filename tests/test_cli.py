@@ -9,7 +9,8 @@ import pytest
 
 from experiments.run import main
 from metadt_jax.config import resolve
-from metadt_jax.pipeline import dataset_path
+from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, dataset_path,
+                                 use_concurrent_gpu_schedule)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -243,6 +244,22 @@ def test_dataset_of_another_env(capsys, tmp_path, smoke_run):
     _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
                              "--cache", cache], "is for env 'cheetah_vel'")
     assert not out.exists()
+
+
+def test_concurrent_gpu_schedule_keeps_the_users_xla_flags(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    use_concurrent_gpu_schedule()
+    assert os.environ["XLA_FLAGS"] == CONCURRENT_GPU_SCHEDULE
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+    use_concurrent_gpu_schedule()
+    assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=8 "
+                                       "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT")
+    use_concurrent_gpu_schedule()   # idempotent
+    assert os.environ["XLA_FLAGS"].count("scheduling_mode") == 1
+    # A scheduling mode the user chose wins.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_command_buffer_scheduling_mode=LHS")
+    use_concurrent_gpu_schedule()
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_command_buffer_scheduling_mode=LHS"
 
 
 def test_help_and_dry_run(capsys):

@@ -158,20 +158,25 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
         partial, config_hash, checkpoint_every_s, progress, log_dir))
     t_sac = time.perf_counter() - t0
+    # Wall-clock of each part after SAC (compiles included): where the data stage's time goes.
+    seconds, t0 = {}, time.perf_counter()
     if checkpoint_dir is not None:
         save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
                                                 "save_every": sac_cfg.save_every})
         remove(partial)
+    seconds["checkpoint_save"], t0 = time.perf_counter() - t0, time.perf_counter()
     scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, keys.score,
                                 data_cfg.rollout_actions)
+    seconds["checkpoint_scoring"], t0 = time.perf_counter() - t0, time.perf_counter()
     r_random = random_returns(env, tasks, keys.random, sac_cfg.random_episodes)
+    seconds["random_policy"] = time.perf_counter() - t0
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
     chosen = normalised[np.arange(n_tasks), medium_ids]
     pick = lambda ids: jax.tree.map(lambda x: np.asarray(x[jnp.arange(n_tasks), ids]),
                                     checkpoints)
     summary = {
-        "sac_seconds": t_sac,
+        "sac_seconds": t_sac, "after_sac_seconds": seconds,
         "random_return": r_random.tolist(), "expert_return": scores[:, -1].tolist(),
         "medium_checkpoint": medium_ids.tolist(),
         "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
