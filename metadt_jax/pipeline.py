@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import sys
 import time
 from typing import Callable, Dict, List, Optional
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 
 import envs
@@ -75,9 +77,11 @@ CONCURRENT_GPU_SCHEDULE = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 def use_concurrent_gpu_schedule() -> None:
     """Adds CONCURRENT_GPU_SCHEDULE to XLA_FLAGS unless they already choose a scheduling mode
     (set --xla_gpu_command_buffer_scheduling_mode=LHS or SERIALIZE there to opt out). For the
-    entry points, before the first computation; CPU ignores the flag."""
+    entry points, before the first computation; CPU ignores the flag. Older jaxlibs (before
+    0.8), whose XLA aborts on a flag it does not know, are left alone."""
+    release = tuple(int(p) for p in re.findall(r"\d+", jaxlib.__version__)[:2])
     flags = os.environ.get("XLA_FLAGS", "")
-    if CONCURRENT_GPU_SCHEDULE.split("=")[0] not in flags:
+    if release >= (0, 8) and CONCURRENT_GPU_SCHEDULE.split("=")[0] not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_GPU_SCHEDULE}".strip()
 
 
