@@ -83,9 +83,12 @@ def make_dataset(arrays: Dict[str, np.ndarray], *, env, dataset_type: str, split
 
 
 def save_dataset(path: str, dataset: OfflineDataset) -> None:
-    """Writes the archive atomically: under `path` there is either the old file or the new."""
+    """Writes the archive atomically: under `path` there is either the old file or the new.
+    Stored, not deflated: Cheetah-Vel MJX trajectories deflate only to 0.89-0.92 of their size,
+    at about 30 MB/s on one core of a 2-core CPU, so a 172 MB dataset took about 6 s to write
+    against 0.3 s stored."""
     with atomic_path(path) as tmp:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
             for name in ARRAY_NAMES:
                 buffer = io.BytesIO()
                 np.save(buffer, getattr(dataset, name), allow_pickle=False)
