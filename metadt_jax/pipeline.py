@@ -70,7 +70,7 @@ def use_compilation_cache(cache: str) -> None:
 # concurrently instead of in program order. The trainers' steps are hundreds of kernels of a
 # few microseconds each, so this is their largest single gain: Meta-DT at the paper's
 # Cheetah-Vel shapes, one seed, 917 -> 1,067 steps/s, five seeds 298.5 -> 325.5 (one H200,
-# same program, same losses up to float error; experiments/results/bench_h100/README.md).
+# same code, same losses up to float error; experiments/results/bench_h100/README.md).
 CONCURRENT_GPU_SCHEDULE = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 
 
@@ -124,9 +124,9 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
 
 def _sac_parts(summary: dict) -> str:
     """SAC's part of the data stage's time (train_dataset_policies' record)."""
-    parts = summary.get("after_sac_seconds", {})
     return ", ".join([f"SAC {summary['sac_seconds']:.1f} s"] +
-                     [f"{k.replace('_', ' ')} {v:.1f} s" for k, v in parts.items()])
+                     [f"{k.replace('_', ' ')} {v:.1f} s"
+                      for k, v in summary["after_sac_seconds"].items()])
 
 
 def policies_file(dataset_folder: str) -> str:
