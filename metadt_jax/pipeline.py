@@ -106,7 +106,7 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
         if trained:
             policies = train_dataset_policies(
                 env, split, cfg.sac, cfg.data, progress,
-                os.path.join(folder, "sac_actor_checkpoints"), checkpoint_every_s, log_dir)
+                os.path.join(folder, "sac.partial"), checkpoint_every_s, log_dir)
             save_dataset_policies(policies_path, policies, data_hash, split)
         else:
             policies = load_dataset_policies(policies_path, data_hash, split)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax import progress
+from metadt_jax import progress, resumable
+from metadt_jax.collect import build_datasets
 from metadt_jax.collect.build_datasets import train_sac
-from metadt_jax.config import SACConfig, resolve
+from metadt_jax.config import DatasetConfig, SACConfig, resolve
 from metadt_jax.pipeline import train_world_models
 from metadt_jax.resumable import LoopOptions, Terminated, run_resumable, save_due
 
@@ -45,6 +46,37 @@ def test_sac_resumes_to_the_same_checkpoints(tmp_path, monkeypatch):
     assert (tmp_path / "sac.partial").exists()
     resumed = train_sac(env, tasks, cfg, key, opts)
     _same(reference, resumed)
+
+
+def test_dataset_policies_keep_the_sac_state_until_the_checkpoints_are_scored(tmp_path,
+                                                                            monkeypatch):
+    """A run killed while scoring resumes SAC from its last saved state instead of training
+    it again, gives the same policies, and a finished run leaves nothing behind."""
+    env, split = envs.make("point_robot"), envs.make("point_robot").task_split()
+    cfg = SACConfig(total_steps=400, warmup_steps=40, save_every=40, hidden=16, batch_size=16,
+                    score_episodes=1, random_episodes=1)
+    data_cfg = DatasetConfig(episodes_per_task=2)
+    reference = build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False)
+    partial = tmp_path / "sac.partial"
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+    with monkeypatch.context() as m:
+        m.setattr(build_datasets, "score_checkpoints", killed)
+        with pytest.raises(KeyboardInterrupt):
+            build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False,
+                                                  str(partial), 0.0)
+    assert partial.exists()
+    restored = []
+    real_load = resumable.load_partial
+    monkeypatch.setattr(resumable, "load_partial",
+                        lambda *a: restored.append(real_load(*a)) or restored[-1])
+    resumed = build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False,
+                                                    str(partial), 0.0)
+    assert restored and restored[0] is not None          # SAC resumed, not trained again
+    assert list(tmp_path.iterdir()) == []
+    _same((reference.medium, reference.expert), (resumed.medium, resumed.expert))
+    assert resumed.summary["checkpoint_scores"] == reference.summary["checkpoint_scores"]
 
 
 def test_world_model_resumes_to_the_same_parameters(tmp_path, monkeypatch):

@@ -21,7 +21,7 @@ import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
-from metadt_jax.checkpoint import remove, save_tree
+from metadt_jax.checkpoint import remove
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
@@ -144,32 +144,29 @@ class DatasetPolicies(NamedTuple):
 
 def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
                            data_cfg: DatasetConfig, progress: bool = True,
-                           checkpoint_dir: str | None = None, checkpoint_every_s: float = 30.0,
+                           partial_dir: str | None = None, checkpoint_every_s: float = 30.0,
                            log_dir: str | None = None) -> DatasetPolicies:
     """SAC on every task, checkpoint scoring and the Medium selection (paper App. B.2).
-    With `checkpoint_dir`, every actor checkpoint ([task, n_ckpt, ...]) is saved there and SAC
-    resumes from `checkpoint_dir + ".partial"` after an interruption."""
+    With `partial_dir`, SAC's state is saved there every `checkpoint_every_s` and an
+    interrupted run resumes from it; it is removed once the checkpoints are scored, so a run
+    killed while scoring redoes at most the SAC steps after the last save."""
     keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
     config_hash = stage_hash(sac_cfg, data_cfg)
-    partial = checkpoint_dir + ".partial" if checkpoint_dir is not None else None
     checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
-        partial, config_hash, checkpoint_every_s, progress, log_dir))
+        partial_dir, config_hash, checkpoint_every_s, progress, log_dir))
     t_sac = time.perf_counter() - t0
     # Wall-clock of each part after SAC (compiles included): where the data stage's time goes.
     seconds, t0 = {}, time.perf_counter()
-    if checkpoint_dir is not None:
-        save_tree(checkpoint_dir, checkpoints, {"config_hash": config_hash,
-                                                "save_every": sac_cfg.save_every})
-        remove(partial)
-    seconds["checkpoint_save"], t0 = time.perf_counter() - t0, time.perf_counter()
     scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, keys.score,
                                 data_cfg.rollout_actions)
     seconds["checkpoint_scoring"], t0 = time.perf_counter() - t0, time.perf_counter()
     r_random = random_returns(env, tasks, keys.random, sac_cfg.random_episodes)
     seconds["random_policy"] = time.perf_counter() - t0
+    if partial_dir is not None:
+        remove(partial_dir)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
                                            data_cfg.medium_high)
     chosen = normalised[np.arange(n_tasks), medium_ids]
@@ -223,12 +220,12 @@ def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
 
 
 def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
-                     progress: bool = True, checkpoint_dir: str | None = None,
+                     progress: bool = True, partial_dir: str | None = None,
                      checkpoint_every_s: float = 30.0, log_dir: str | None = None
                      ) -> Dict[str, OfflineDataset]:
     """SAC on every task, checkpoint scoring, and the medium / expert / mixed datasets:
     `rollout_datasets` of `train_dataset_policies`."""
-    policies = train_dataset_policies(env, split, sac_cfg, data_cfg, progress, checkpoint_dir,
+    policies = train_dataset_policies(env, split, sac_cfg, data_cfg, progress, partial_dir,
                                       checkpoint_every_s, log_dir)
     return rollout_datasets(env, split, sac_cfg, data_cfg, policies)
 
