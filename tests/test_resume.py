@@ -52,7 +52,8 @@ def test_dataset_policies_keep_the_sac_state_until_the_checkpoints_are_scored(tm
                                                                             monkeypatch):
     """A run killed while scoring resumes SAC from its last saved state instead of training
     it again, gives the same policies, and a finished run leaves nothing behind."""
-    env, split = envs.make("point_robot"), envs.make("point_robot").task_split()
+    env = envs.make("point_robot")
+    split = env.task_split()
     cfg = SACConfig(total_steps=400, warmup_steps=40, save_every=40, hidden=16, batch_size=16,
                     score_episodes=1, random_episodes=1)
     data_cfg = DatasetConfig(episodes_per_task=2)
