@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +19,14 @@ from flax import struct
 # Seed of the fixed train/test task split (documented in the README): tasks are
 # `env.sample_tasks(jax.random.key(TASK_SPLIT_SEED), n_train + n_test)`, ids [0, n_train) train.
 TASK_SPLIT_SEED = 2024
+
+
+def on_cpu(draw: Callable[[], Any]) -> Any:
+    """`draw()`'s arrays as numpy, computed on the CPU backend whatever the default device: a
+    benchmark's tasks must not depend on the accelerator (a GPU's fused multiply-adds moved
+    Cheetah-Vel's goal velocities by one float32 ulp)."""
+    with jax.default_device(jax.devices("cpu")[0]):
+        return jax.tree.map(np.asarray, draw())
 
 
 @struct.dataclass
@@ -51,6 +59,19 @@ class TaskSplit:
             "tasks": jax.tree.map(lambda x: np.asarray(x).tolist(), self.tasks),
         }
 
+    def matches(self, recorded: Any) -> bool:
+        """Whether a split recorded by `to_json` is this one: the same seed and ids, and task
+        parameters equal up to float32 rounding (a split drawn on a GPU before `on_cpu` differs
+        from the CPU's in the last bit)."""
+        mine = self.to_json()
+        if not isinstance(recorded, dict) or any(recorded.get(k) != mine[k]
+                                                 for k in ("seed", "train_ids", "test_ids")):
+            return False
+        (a, a_tree), (b, b_tree) = (jax.tree.flatten(t) for t in (mine["tasks"],
+                                                                  recorded.get("tasks")))
+        return a_tree == b_tree and np.allclose(np.asarray(a, float), np.asarray(b, float),
+                                                rtol=1e-6, atol=0)
+
 
 class Env(abc.ABC):
     """Subclasses set the class attributes and implement the three pure functions."""
@@ -78,7 +99,7 @@ class Env(abc.ABC):
 
     def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
         n = self.n_train_tasks + self.n_test_tasks
-        tasks = jax.tree.map(np.asarray, self.sample_tasks(jax.random.key(seed), n))
+        tasks = on_cpu(lambda: self.sample_tasks(jax.random.key(seed), n))
         return TaskSplit(tasks=tasks, train_ids=np.arange(self.n_train_tasks),
                          test_ids=np.arange(self.n_train_tasks, n), seed=seed)
 

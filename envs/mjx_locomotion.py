@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit, on_cpu
 
 
 def gym_model_path(name: str) -> str:
@@ -190,12 +190,15 @@ class AntDirOOD(AntDir):
     train_max_angle = 1.5 * np.pi
 
     def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
-        k_train, k_test = jax.random.split(jax.random.key(seed))
-        train = jax.random.uniform(k_train, (self.n_train_tasks,), maxval=self.train_max_angle)
-        test = jax.random.uniform(k_test, (self.n_test_tasks,), minval=self.train_max_angle,
-                                  maxval=2 * np.pi)
+        def draw():
+            k_train, k_test = jax.random.split(jax.random.key(seed))
+            train = jax.random.uniform(k_train, (self.n_train_tasks,),
+                                       maxval=self.train_max_angle)
+            test = jax.random.uniform(k_test, (self.n_test_tasks,), minval=self.train_max_angle,
+                                      maxval=2 * np.pi)
+            return {"angle": jnp.concatenate([train, test])}
         n = self.n_train_tasks + self.n_test_tasks
-        return TaskSplit(tasks={"angle": np.asarray(jnp.concatenate([train, test]))},
+        return TaskSplit(tasks=on_cpu(draw),
                          train_ids=np.arange(self.n_train_tasks),
                          test_ids=np.arange(self.n_train_tasks, n), seed=seed)
 

@@ -106,6 +106,14 @@ def test_dataset_policies_file_round_trip_and_refusals(tmp_path):
     other = dataclasses.replace(split, test_ids=split.test_ids[:-1])
     with pytest.raises(DatasetError, match="made for another task split"):
         load_dataset_policies(path, "abc", other)
+    # Tasks one float32 ulp away (another platform's rounding of the same draw) are the same
+    # split; tasks moved by 1e-3 are not.
+    ulp = dataclasses.replace(split, tasks=jax.tree.map(
+        lambda x: np.nextafter(x, np.float32(np.inf)), split.tasks))
+    assert load_dataset_policies(path, "abc", ulp).summary == policies.summary
+    moved = dataclasses.replace(split, tasks=jax.tree.map(lambda x: x + 1e-3, split.tasks))
+    with pytest.raises(DatasetError, match="made for another task split"):
+        load_dataset_policies(path, "abc", moved)
     open(path, "wb").write(b"not a zip")
     with pytest.raises(DatasetError, match="cannot be read"):
         load_dataset_policies(path, "abc", split)

@@ -269,7 +269,7 @@ def load_dataset_policies(path: str, config_hash: str, split: TaskSplit) -> Data
     if meta.get("config_hash") != config_hash:
         raise DatasetError(f"dataset policies {path} were made for config "
                            f"{meta.get('config_hash')!r}, this run has {config_hash!r}")
-    if meta.get("split") != json.loads(json.dumps(split.to_json())):
+    if not split.matches(meta.get("split")):
         raise DatasetError(f"dataset policies {path} were made for another task split "
                            f"(tasks or train/test ids) than this env's; delete the file to "
                            f"retrain SAC")
