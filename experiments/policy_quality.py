@@ -13,6 +13,7 @@ names the preset the file was made with (its SAC and data config must match the 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -28,14 +29,12 @@ ACTIONS = ("stochastic", "deterministic")
 
 def policy_returns(env, sac_cfg, policies, tasks, actions: str, kind: str, n_episodes: int,
                    key) -> np.ndarray:
-    """Mean episode return of every task's `kind` actor on its own task: [task]."""
-    from metadt_jax.collect.rollout import rollout_episodes
-    from metadt_jax.collect.sac import make_policy
-    policy = make_policy(env, sac_cfg, actions)
-    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    run = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
-        env, policy, p, task, k, n_episodes).rewards.sum(-1).mean()))
-    return np.asarray(run(getattr(policies, kind), tasks, jax.random.split(key, n_tasks)))
+    """Mean episode return of every task's `kind` actor on its own task: [task]. Scored as the
+    data stage scores its checkpoints (each actor as a task's only checkpoint)."""
+    from metadt_jax.collect.build_datasets import score_checkpoints
+    actors = jax.tree.map(lambda x: x[:, None], getattr(policies, kind))   # [task, 1, ...]
+    cfg = dataclasses.replace(sac_cfg, score_episodes=n_episodes)
+    return score_checkpoints(env, tasks, actors, cfg, key, actions)[:, 0]
 
 
 def summary_row(kind: str, actions: str, returns: np.ndarray, bar) -> dict:

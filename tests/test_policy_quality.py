@@ -43,7 +43,8 @@ def test_rows_per_policy_and_action_mode(tmp_path, capsys):
     task = jax.tree.map(lambda x: jnp.asarray(x[3]), split.tasks)
     params = jax.tree.map(lambda x: x[3], policies.expert)
     mode = make_policy(env, cfg.sac, "deterministic")
-    key = jax.random.split(jax.random.key(1), 50)[3]
+    # score_checkpoints' keys: one per task, then one per checkpoint (here the only one).
+    key = jax.random.split(jax.random.split(jax.random.key(1), 50)[3], 1)[0]
     by_hand = float(rollout_episodes(env, mode, params, task, key, 2).rewards.sum(-1).mean())
     returns = policy_returns(env, cfg.sac, policies, jax.tree.map(jnp.asarray, split.tasks),
                              "deterministic", "expert", 2, jax.random.key(1))
