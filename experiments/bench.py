@@ -1,11 +1,15 @@
 """python -m experiments.bench: speed and memory figures, as JSON lines and a summary table.
 
-    python -m experiments.bench [--what envs,train,eval] [--envs cheetah_vel,...]
+    python -m experiments.bench [--what envs,data,train,eval] [--envs cheetah_vel,...]
                                 [--batches 1024,8192] [--seeds 5] [--steps 500]
                                 [--pipeline ENV] [--out FILE.jsonl]
 
 - envs: env steps/s of the project's vmapped rollout beside raw `mjx.step` at the same batch
   (experiments.bench_envs).
+- data: where each env's data stage (`--preset paper`) spends its time: SAC's milliseconds per
+  gradient update of all tasks' agents after its compile, and the SAC stage projected from it,
+  then checkpoint scoring, the random policy's returns, the dataset rollouts and the three
+  writes, each timed once, compile included, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
   128, K = 20, k = 5, state 20, action 6), all seeds in one program, beside a PyTorch eager
   model of the same shapes timed in the same process (skipped, with a note, without torch).
@@ -221,6 +225,64 @@ def bench_eval(n_seeds: int) -> list:
     return rows
 
 
+def bench_data(name: str, preset: str = "paper") -> list:
+    """The data stage of env `name` in parts (module docstring). Scoring rolls out the actors
+    of one SAC round in place of all of SAC's checkpoints: a rollout's time does not depend on
+    the weights, so the parts cost what they cost after the full SAC without training it."""
+    import envs
+    from metadt_jax.collect import build_datasets as data_stage
+    from metadt_jax.collect.sac import checkpoint_layout, make_sac
+    from metadt_jax.config import resolve
+    from metadt_jax.data.dataset import save_dataset
+    cfg = resolve(name, preset)
+    env = envs.make(name)
+    split = env.task_split()
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    init, run_segments = make_sac(env, cfg.sac)
+    sac = jax.jit(jax.vmap(init))(jax.random.split(jax.random.key(0), n_tasks), tasks)
+    run = jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1,
+                  donate_argnums=0)
+    per_call = checkpoint_layout(cfg.sac, env.episode_len).per_round   # checkpoints per call
+    env_steps = per_call * cfg.sac.save_every                           # per task and call
+    updates = env_steps // cfg.sac.envs_per_task * cfg.sac.updates_per_iteration
+    # Calls until SAC's warm-up (no updates) is over, the first one with the compile.
+    t0, done = time.perf_counter(), 0
+    while done <= cfg.sac.warmup_steps:
+        (sac, actors, _), done = jax.block_until_ready(run(sac, per_call)), done + env_steps
+    warm_s = time.perf_counter() - t0
+    (sac, actors, _), seconds = _timed(run, sac, per_call)
+    rows = [{"bench": "data", "env": name, "part": "sac", "ms_per_update": 1e3 * seconds / updates,
+             "tasks": n_tasks, "updates_per_call": updates, "compile_and_warmup_s": warm_s,
+             "projected_s": warm_s + seconds * (cfg.sac.total_steps - done) / env_steps}]
+    del sac   # the replay buffers
+    n_ckpt = cfg.sac.total_steps // cfg.sac.save_every
+    checkpoints = jax.tree.map(   # [task, n_ckpt, ...]: one round's actors, tiled
+        lambda x: jnp.tile(x, (1, -(-n_ckpt // per_call)) + (1,) * (x.ndim - 2))[:, :n_ckpt],
+        actors)
+    actor = jax.tree.map(lambda x: np.asarray(x[:, -1]), actors)
+    policies = data_stage.DatasetPolicies(actor, actor, {"sac_seconds": 0.0})
+    parts = {
+        "checkpoint_scoring": lambda: data_stage.score_checkpoints(
+            env, tasks, checkpoints, cfg.sac, jax.random.key(1), cfg.data.rollout_actions),
+        "random_policy": lambda: data_stage.random_returns(env, tasks, jax.random.key(2),
+                                                           cfg.sac.random_episodes)}
+    for part, fn in parts.items():
+        rows.append({"bench": "data", "env": name, "part": part, "seconds": _timed(fn)[1]})
+    datasets, seconds = _timed(data_stage.rollout_datasets, env, split, cfg.sac, cfg.data,
+                               policies)
+    rows.append({"bench": "data", "env": name, "part": "rollouts", "seconds": seconds})
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        for kind, dataset in datasets.items():
+            save_dataset(os.path.join(tmp, f"{kind}.npz"), dataset)
+        rows.append({"bench": "data", "env": name, "part": "writes",
+                     "seconds": time.perf_counter() - t0,
+                     "mb": sum(os.path.getsize(os.path.join(tmp, f)) for f in os.listdir(tmp))
+                     / 2 ** 20})
+    return rows
+
+
 def bench_pipeline(env: str, n_seeds: int) -> list:
     from metadt_jax.config import resolve
     from metadt_jax.pipeline import run
@@ -239,7 +301,7 @@ def bench_pipeline(env: str, n_seeds: int) -> list:
 
 
 def bench_list(text: str) -> tuple:
-    return choice_list(text, ("envs", "train", "eval"), "bench")
+    return choice_list(text, ("envs", "data", "train", "eval"), "bench")
 
 
 def dtype_list(text: str) -> tuple:
@@ -251,7 +313,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--what", default=("train", "eval"), type=bench_list,
-                   help="any of envs, train, eval, comma-separated")
+                   help="any of envs, data, train, eval, comma-separated")
     p.add_argument("--envs", default=PAPER_MJX_ENVS, type=mjx_env_list)
     p.add_argument("--batches", default=(1024, 8192), type=positive_int_list)
     p.add_argument("--seeds", type=positive_int, default=5)
@@ -282,6 +344,9 @@ def main(argv=None) -> int:
         for name in args.envs:
             for batch in args.batches:
                 emit([bench_env(name, batch, 50, 3)])
+    if "data" in what:
+        for name in args.envs:
+            emit(bench_data(name))
     if "train" in what:
         emit(bench_train(args.seeds, args.steps, args.dtypes))
     if "eval" in what:
@@ -296,6 +361,11 @@ def main(argv=None) -> int:
         elif r["bench"] == "eval":
             print(f"| eval | {r['mode']} {r['episodes']} episodes | {r['seconds']:.2f} s after "
                   f"compile ({r['compile_and_first_s']:.1f} s first call) | {r['device']} |")
+        elif r["bench"] == "data":
+            figure = (f"{r['ms_per_update']:.3f} ms per update, {r['projected_s']:.0f} s "
+                      f"projected" if r["part"] == "sac" else f"{r['seconds']:.1f} s")
+            print(f"| data | {r['env']} {r['part'].replace('_', ' ')} | {figure} | "
+                  f"{r['device']} |")
         elif r["bench"] == "pipeline":
             print(f"| pipeline | {r['env']} {r['mode']} | {r['wall_s']:.0f} s "
                   f"{r['stage_seconds']} | {r['device']} |")

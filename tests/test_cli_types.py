@@ -22,7 +22,7 @@ def test_value_types_by_hand():
 
 
 @pytest.mark.parametrize("main, argv, match", [
-    (bench.main, ["--what", "foo"], "argument --what: unknown bench 'foo'; valid: envs, train"),
+    (bench.main, ["--what", "foo"], "argument --what: unknown bench 'foo'; valid: envs, data, train"),
     (bench.main, ["--seeds", "0"], "argument --seeds: must be an integer >= 1; got '0'"),
     (bench.main, ["--dtypes", "float16"], "unknown dtype 'float16'; valid: float32, bfloat16"),
     (bench.main, ["--pipeline", "nope"], "argument --pipeline: unknown env 'nope'; valid: "),
