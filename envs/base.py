@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +84,9 @@ class Env(abc.ABC):
     action_high: float   # actions live in [-action_high, action_high]^act_dim
     # Return-to-go scale of the transformer input (original: 10 Point-Robot, 500 otherwise).
     rtg_scale: float = 500.0
+    # Episodes that may run at once: None for pure-JAX envs; host-simulated envs (Meta-World)
+    # hold one simulator per running episode, and the data stage stays below their cap.
+    max_parallel_episodes: Optional[int] = None
 
     @abc.abstractmethod
     def sample_tasks(self, key: jax.Array, n: int) -> Any:

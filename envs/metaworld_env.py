@@ -14,6 +14,11 @@ again, while a gap (a dropped step) raises. Every step's result feeds the next s
 input, so none is dropped in practice. Resets are deterministic from the key: the same
 (key, task) gives the same episode, whichever slot it lands in.
 
+Each running episode holds its own simulator (about 22 MB): a pool holds at most
+`simulator_cap()` of them, a batch of more episodes is refused (`PoolFull`) rather than given
+shared simulators, and the data stage runs its rollouts in groups below the cap
+(`Env.max_parallel_episodes`).
+
 Tasks: `metaworld.ML1(<name>-v3, seed=TASK_SPLIT_SEED)` gives 50 train and 50 test goals; ids
 0..14 are its first 15 train tasks, 15..19 its first 5 test tasks. The goal is hidden: the last
 3 observation entries (the goal position) are zero, as in ML1's partially observable setting,
@@ -27,7 +32,7 @@ import socket
 import subprocess
 import sys
 from multiprocessing.connection import Connection
-from typing import Dict, Optional
+from typing import Dict, List, Optional
 
 import jax
 import jax.numpy as jnp
@@ -38,11 +43,26 @@ from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
 from envs.metaworld_worker import ACT_DIM, HORIZON, N_TEST, N_TRAIN, OBS_DIM
 
 REPLY_TIMEOUT_S = 120.0
+# Simulators one pool holds at most: the most episodes that may run at once
+# (MetaWorldEnv.max_parallel_episodes; the data stage keeps below it). One v3 simulator took
+# 20.6-21.8 MB and 150-180 ms to build on a 2-core CPU (reach, sweep, door-lock), so 1,024
+# (64 for each of 16 workers, enough to keep every core busy) need about 22 GB; smaller
+# machines hold what fits in half their memory.
+MAX_SIMULATORS, SIMULATOR_MB = 1024, 22
+
+
+def simulator_cap() -> int:
+    total_mb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 20
+    return max(1, min(MAX_SIMULATORS, int(0.5 * total_mb / SIMULATOR_MB)))
 WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_worker.py")
 
 
 class WorkerDied(RuntimeError):
     """A Meta-World worker process exited; the message names it and its exit code."""
+
+
+class PoolFull(RuntimeError):
+    """More episodes asked to run at once than the pool has simulators."""
 
 
 class WorkerPool:
@@ -51,7 +71,7 @@ class WorkerPool:
     is unsafe once JAX runs threads, and multiprocessing's spawn re-imports the caller's
     main script)."""
 
-    def __init__(self, benchmark: str, n_workers: int, max_slots: int = 4096):
+    def __init__(self, benchmark: str, n_workers: int, max_slots: Optional[int] = None):
         self.benchmark = benchmark
         self.conns, self.procs = [], []
         for _ in range(n_workers):
@@ -64,12 +84,14 @@ class WorkerPool:
             self.procs.append(proc)
         self.next_slot = 0
         self.free_slots: set = set()             # slots whose episode has ended
-        # (task, seed) of each slot's current episode: a re-run reset finds its slot again.
-        self.slot_of_reset: Dict[tuple, int] = {}
+        # (task, seed) of each slot's current episode, and the slots reset to each pair
+        # (several when one batch repeats it): a re-run reset finds its slots again.
+        self.slots_of_reset: Dict[tuple, List[int]] = {}
         self.reset_of_slot: Dict[int, tuple] = {}
         self.reset_tick: Dict[int, int] = {}     # when each slot was last reset
+        self.steps_taken: Dict[int, int] = {}    # steps of each slot's current episode
         self.tick = 0
-        self.max_slots = max_slots
+        self.max_slots = max_slots or simulator_cap()
 
     def _call(self, kind: str, slots: np.ndarray, second: np.ndarray, third: np.ndarray
               ) -> Dict[int, tuple]:
@@ -103,24 +125,45 @@ class WorkerPool:
                              f"{proc.returncode}; the simulators it held are lost")
 
     def reset(self, task_ids: np.ndarray, seeds: np.ndarray) -> tuple:
-        """[B] task ids and seeds -> ([B] slots, [B, 39] observations)."""
+        """[B] task ids and seeds -> ([B] slots, [B, 39] observations). The B episodes get B
+        different simulators; more than `max_slots` at once is an error, never a shared
+        simulator (which would hand one episode's steps to another)."""
+        if len(task_ids) > self.max_slots:
+            raise PoolFull(f"Meta-World: {len(task_ids)} episodes reset at once, more than "
+                               f"the {self.max_slots} simulators of the pool; run at most "
+                               f"{self.max_slots} episodes at once")
+        claimed: set = set()
+        abandoned = None   # unfinished episodes of earlier batches, oldest first (on demand)
         slots = []
         for task_id, seed in zip(task_ids.tolist(), seeds.tolist()):
             key = (int(task_id), int(seed))
-            slot = self.slot_of_reset.get(key)
-            if slot is None:   # a fresh episode: a finished episode's simulator, or a new one
+            # The same reset again (the compiler re-ran it): a simulator reset to this pair
+            # that has not stepped since and that no other episode of this batch holds.
+            slot = next((s for s in self.slots_of_reset.get(key, ())
+                         if s not in claimed and self.steps_taken[s] == 0), None)
+            if slot is None:
                 if not self.free_slots and self.next_slot >= self.max_slots:
-                    # Every simulator is taken: recycle the longest-running one (an episode
-                    # abandoned before its end; were it still running, its next step fails).
-                    self.free_slots.add(min(self.reset_of_slot, key=self.reset_tick.get))
+                    # Every simulator is taken: recycle the longest-running one of an earlier
+                    # batch (an episode abandoned before its end; were it still running, its
+                    # next step fails).
+                    if abandoned is None:
+                        abandoned = iter(sorted(set(self.reset_of_slot) - self.free_slots,
+                                                key=self.reset_tick.get))
+                    self.free_slots.add(next(s for s in abandoned if s not in claimed))
                 if self.free_slots:
                     slot = self.free_slots.pop()
-                    self.slot_of_reset.pop(self.reset_of_slot.pop(slot, None), None)
+                    previous = self.reset_of_slot.pop(slot, None)
+                    if previous is not None:
+                        self.slots_of_reset[previous].remove(slot)
+                        if not self.slots_of_reset[previous]:
+                            del self.slots_of_reset[previous]
                 else:
                     slot, self.next_slot = self.next_slot, self.next_slot + 1
-                self.slot_of_reset[key], self.reset_of_slot[slot] = slot, key
+                self.slots_of_reset.setdefault(key, []).append(slot)
+                self.reset_of_slot[slot] = key
+            claimed.add(slot)
             self.tick += 1
-            self.reset_tick[slot] = self.tick
+            self.reset_tick[slot], self.steps_taken[slot] = self.tick, 0
             slots.append(slot)
         slots = np.asarray(slots, np.int64)
         obs = np.zeros((len(slots), OBS_DIM), np.float32)
@@ -134,6 +177,8 @@ class WorkerPool:
         rewards = np.zeros(len(slots), np.float32)
         for w, (ids, (o, r)) in self._call("step", slots, t, actions).items():
             obs[ids], rewards[ids] = o, r
+        for slot, step in zip(slots.tolist(), t.tolist()):
+            self.steps_taken[slot] = max(self.steps_taken[slot], step + 1)
         self.free_slots.update(s for s, step in zip(slots.tolist(), t.tolist())
                                if step + 1 == HORIZON)
         return obs, rewards
@@ -151,10 +196,10 @@ class WorkerPool:
 
 
 def worker_failure(err: BaseException) -> Optional[str]:
-    """The one-line cause when `err` is a host-callback failure of a Meta-World worker (JAX
+    """The one-line cause when `err` is a host-callback failure of the Meta-World pool (JAX
     wraps it in a JaxRuntimeError carrying the traceback text), else None."""
     for line in str(err).splitlines():
-        for marker in ("WorkerDied: ", "RuntimeError: Meta-World worker"):
+        for marker in ("WorkerDied: ", "PoolFull: ", "RuntimeError: Meta-World worker"):
             if marker in line:
                 return line[line.index(marker):].replace("RuntimeError: ", "", 1)
     return None
@@ -187,6 +232,10 @@ class MetaWorldEnv(Env):
     obs_dim, act_dim, episode_len = OBS_DIM, ACT_DIM, HORIZON
     n_train_tasks, n_test_tasks = N_TRAIN, N_TEST
     action_high = 1.0
+
+    @property
+    def max_parallel_episodes(self) -> int:
+        return self.pool.max_slots if self.benchmark in _POOLS else simulator_cap()
 
     def __init__(self, n_workers: Optional[int] = None):
         self.n_workers = n_workers

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import envs
-from envs.metaworld_env import WorkerDied, WorkerPool, episode_seed, worker_failure
+from envs.metaworld_env import (PoolFull, WorkerDied, WorkerPool, episode_seed,
+                                worker_failure)
 from metadt_jax.errors import error_line
 from envs.metaworld_worker import HORIZON, make_tasks
 
@@ -134,5 +135,48 @@ def test_dead_worker_inside_jit_surfaces_as_one_line():
         cause = worker_failure(info.value)
         assert cause.startswith("WorkerDied: Meta-World worker 0") and "exit code -9" in cause
         assert error_line(info.value) == cause      # what run and sweep print
+    finally:
+        metaworld_env._POOLS.pop("reach-v3").close()
+
+
+def test_episodes_of_one_batch_never_share_a_simulator():
+    """More episodes at once than simulators is an error (it once silently gave two episodes
+    one simulator); equal (task, seed) pairs in one batch get their own; a re-run reset
+    keeps its simulators."""
+    pool = WorkerPool("reach-v3", 1, max_slots=3)
+    try:
+        with pytest.raises(PoolFull, match="4 episodes reset at once, more than the 3 "
+                                           "simulators"):
+            pool.reset(np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4]))
+        twins, obs = pool.reset(np.array([0, 0]), np.array([7, 7]))
+        assert twins[0] != twins[1] and np.array_equal(obs[0], obs[1])
+        rerun, _ = pool.reset(np.array([0, 0]), np.array([7, 7]))
+        assert sorted(rerun.tolist()) == sorted(twins.tolist()) and pool.next_slot == 2
+        actions = np.array([[1, 0, 0, 0], [-1, 0, 0, 0]], np.float32)
+        stepped, _ = pool.step(twins, np.array([0, 0]), actions)
+        assert not np.array_equal(stepped[0], stepped[1])
+        # Pool full (3 simulators, none finished): a batch of two recycles the two oldest
+        # abandoned episodes, each once; the same (task, seed) after stepping is a new episode.
+        pool.reset(np.array([1]), np.array([8]))
+        again, _ = pool.reset(np.array([0, 2]), np.array([7, 9]))
+        assert len(set(again.tolist())) == 2 and set(again.tolist()) <= set(twins.tolist())
+    finally:
+        pool.close()
+
+
+def test_too_many_episodes_inside_jit_surface_as_one_line():
+    from envs import metaworld_env
+    shared = metaworld_env._POOLS.pop("reach-v3", None)
+    if shared is not None:
+        shared.close()
+    metaworld_env._POOLS["reach-v3"] = WorkerPool("reach-v3", 1, max_slots=2)
+    env = envs.make("reach")
+    try:
+        with pytest.raises(Exception) as info:
+            jax.block_until_ready(jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(
+                jax.random.split(jax.random.key(0), 3), {"task_id": jnp.int32(0)}))
+        assert error_line(info.value) == ("PoolFull: Meta-World: 3 episodes reset at once, "
+                                          "more than the 2 simulators of the pool; run at "
+                                          "most 2 episodes at once")
     finally:
         metaworld_env._POOLS.pop("reach-v3").close()

@@ -183,3 +183,40 @@ def test_checkpoint_interval_must_fit_the_rounds():
     cfg = SACConfig(save_every=14, envs_per_task=2)
     with pytest.raises(ValueError, match="divisor or multiple of the episode length"):
         checkpoint_layout(cfg, 20)
+
+
+def test_capped_envs_run_the_same_episodes_in_groups():
+    """An env that caps its running episodes (Meta-World: one simulator each) gets the same
+    scores, random returns and datasets, rolled out in groups below the cap."""
+    from metadt_jax.collect.build_datasets import (random_returns, rollout_datasets,
+                                                   score_checkpoints)
+    from metadt_jax.collect.rollout import episodes_at_once
+    free, capped = envs.make("point_robot"), envs.make("point_robot")
+    capped.max_parallel_episodes = 7
+    assert episodes_at_once(free, 10, 100) is None and episodes_at_once(capped, 2, 3) is None
+    assert episodes_at_once(capped, 2, 5) == 3 and episodes_at_once(capped, 9, 5) == 1
+    cfg = resolve("point_robot", "smoke")
+    sac = dataclasses.replace(cfg.sac, score_episodes=3, random_episodes=5)
+    data = dataclasses.replace(cfg.data, episodes_per_task=5)
+    split = free.task_split()
+    split = type(split)(jax.tree.map(lambda x: x[:2], split.tasks), np.arange(1),
+                        np.arange(1, 2), split.seed)
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    actors = jax.vmap(lambda k: Actor(sac.hidden, 2).init(k, jnp.zeros(2)))(
+        jax.random.split(jax.random.key(0), 2 * 4))
+    checkpoints = jax.tree.map(lambda x: x.reshape((2, 4) + x.shape[1:]), actors)
+    # Two tasks x 3 episodes: one checkpoint at a time under the cap of 7 (else groups of 25).
+    scores = [score_checkpoints(e, tasks, checkpoints, sac, jax.random.key(1))
+              for e in (capped, free)]
+    np.testing.assert_allclose(*scores, rtol=1e-6)
+    np.testing.assert_allclose(random_returns(capped, tasks, jax.random.key(2), 5),
+                               random_returns(free, tasks, jax.random.key(2), 5), rtol=1e-6)
+    final = jax.tree.map(lambda x: np.asarray(x[:, -1]), checkpoints)
+    policies = DatasetPolicies(final, final, {"sac_seconds": 0.0})
+    grouped, whole = (rollout_datasets(e, split, sac, data, policies) for e in (capped, free))
+    for kind in ("medium", "expert", "mixed"):
+        # Batched matmuls of other sizes round differently: float32 error only.
+        np.testing.assert_allclose(grouped[kind].observations, whole[kind].observations,
+                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(grouped[kind].rewards, whole[kind].rewards, rtol=1e-5,
+                                   atol=1e-6)

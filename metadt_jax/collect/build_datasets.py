@@ -22,7 +22,7 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
 from metadt_jax.checkpoint import remove
-from metadt_jax.collect.rollout import random_policy, rollout_episodes
+from metadt_jax.collect.rollout import episodes_at_once, random_policy, rollout_episodes
 from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
@@ -68,18 +68,23 @@ def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key,
     """Mean return of every checkpoint on its own task, acting as the dataset rollouts do
     (`actions`, see make_policy): [task, n_ckpt]."""
     policy = make_policy(env, cfg, actions)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    # Checkpoints in vmapped groups of 25 (memory stays bounded with hundreds of them), fewer
+    # where the env caps the episodes running at once.
+    group = 25
+    if env.max_parallel_episodes is not None:
+        group = max(1, min(group, env.max_parallel_episodes // (n_tasks * cfg.score_episodes)))
+    at_once = episodes_at_once(env, n_tasks * group, cfg.score_episodes)
 
     def score_one(params, task, key):
-        return rollout_episodes(env, policy, params, task, key, cfg.score_episodes).rewards.sum(
-            -1).mean()
+        return rollout_episodes(env, policy, params, task, key, cfg.score_episodes,
+                                at_once).rewards.sum(-1).mean()
 
     def score_task(ckpts, task, key):
-        # Checkpoints in vmapped groups of 25: memory stays bounded with hundreds of them.
         n_ckpt = jax.tree.leaves(ckpts)[0].shape[0]
         return jax.lax.map(lambda c: score_one(c[0], task, c[1]),
-                           (ckpts, jax.random.split(key, n_ckpt)), batch_size=25)
+                           (ckpts, jax.random.split(key, n_ckpt)), batch_size=group)
 
-    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     return np.asarray(jax.jit(jax.vmap(score_task))(checkpoints, tasks,
                                                     jax.random.split(key, n_tasks)))
 
@@ -87,8 +92,9 @@ def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key,
 def random_returns(env: Env, tasks, key, n_episodes: int) -> np.ndarray:
     """Mean return of the uniform-random policy per task: [task]."""
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    at_once = episodes_at_once(env, n_tasks, n_episodes)
     run = jax.vmap(lambda task, k: rollout_episodes(env, random_policy(env), None, task, k,
-                                                    n_episodes).rewards.sum(-1).mean())
+                                                    n_episodes, at_once).rewards.sum(-1).mean())
     return np.asarray(jax.jit(run)(tasks, jax.random.split(key, n_tasks)))
 
 
@@ -199,8 +205,10 @@ def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     both_tasks = jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks)
     both_keys = jnp.concatenate([jax.random.split(keys.medium, n_tasks),
                                  jax.random.split(keys.expert, n_tasks)])
+    at_once = episodes_at_once(env, 2 * n_tasks, data_cfg.episodes_per_task)
     traj = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
-        env, policy, p, task, k, data_cfg.episodes_per_task)))(both, both_tasks, both_keys)
+        env, policy, p, task, k, data_cfg.episodes_per_task, at_once)))(both, both_tasks,
+                                                                         both_keys)
     trajectories = {"medium": jax.tree.map(lambda x: x[:n_tasks], traj),
                     "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
     trajectories["mixed"] = mix_episodes(trajectories["medium"], trajectories["expert"],

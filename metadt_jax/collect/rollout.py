@@ -2,7 +2,7 @@
 by the caller, over tasks)."""
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 
@@ -33,10 +33,26 @@ def rollout_episode(env: Env, policy: Policy, params, task, key) -> Trajectories
     return Trajectories(obs, actions, rewards, next_obs)
 
 
-def rollout_episodes(env: Env, policy: Policy, params, task, key, n_episodes: int):
-    """n_episodes independent episodes of one task: fields [n_episodes, T, ...]."""
+def rollout_episodes(env: Env, policy: Policy, params, task, key, n_episodes: int,
+                     at_once: Optional[int] = None):
+    """n_episodes independent episodes of one task: fields [n_episodes, T, ...]. All run at
+    once (vmap), or groups of `at_once` one after another (the same episodes: each keeps its
+    key)."""
     keys = jax.random.split(key, n_episodes)
-    return jax.vmap(lambda k: rollout_episode(env, policy, params, task, k))(keys)
+    one = lambda k: rollout_episode(env, policy, params, task, k)
+    if at_once is None or at_once >= n_episodes:
+        return jax.vmap(one)(keys)
+    return jax.lax.map(one, keys, batch_size=at_once)
+
+
+def episodes_at_once(env: Env, copies: int, n_episodes: int) -> Optional[int]:
+    """How many of n_episodes may run at once when the rollout runs `copies` times side by side
+    (vmapped over tasks, checkpoints...): all (None) unless that exceeds the env's cap on
+    running episodes (Env.max_parallel_episodes)."""
+    cap = env.max_parallel_episodes
+    if cap is None or copies * n_episodes <= cap:
+        return None
+    return max(1, cap // copies)
 
 
 def random_policy(env: Env) -> Policy:
