@@ -179,8 +179,8 @@ class WorkerPool:
             obs[ids], rewards[ids] = o, r
         for slot, step in zip(slots.tolist(), t.tolist()):
             self.steps_taken[slot] = max(self.steps_taken[slot], step + 1)
-        self.free_slots.update(s for s, step in zip(slots.tolist(), t.tolist())
-                               if step + 1 == HORIZON)
+            if step + 1 == HORIZON:
+                self.free_slots.add(slot)
         return obs, rewards
 
     def close(self) -> None:
