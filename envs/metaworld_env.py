@@ -43,6 +43,7 @@ from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
 from envs.metaworld_worker import ACT_DIM, HORIZON, N_TEST, N_TRAIN, OBS_DIM
 
 REPLY_TIMEOUT_S = 120.0
+WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_worker.py")
 # Simulators one pool holds at most: the most episodes that may run at once
 # (MetaWorldEnv.max_parallel_episodes; the data stage keeps below it). One v3 simulator took
 # 20.6-21.8 MB and 150-180 ms to build on a 2-core CPU (reach, sweep, door-lock), so 1,024
@@ -54,7 +55,6 @@ MAX_SIMULATORS, SIMULATOR_MB = 1024, 22
 def simulator_cap() -> int:
     total_mb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 20
     return max(1, min(MAX_SIMULATORS, int(0.5 * total_mb / SIMULATOR_MB)))
-WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_worker.py")
 
 
 class WorkerDied(RuntimeError):
@@ -129,9 +129,9 @@ class WorkerPool:
         different simulators; more than `max_slots` at once is an error, never a shared
         simulator (which would hand one episode's steps to another)."""
         if len(task_ids) > self.max_slots:
-            raise PoolFull(f"Meta-World: {len(task_ids)} episodes reset at once, more than "
-                               f"the {self.max_slots} simulators of the pool; run at most "
-                               f"{self.max_slots} episodes at once")
+            raise PoolFull(f"Meta-World: {len(task_ids)} episodes reset at once, more than the "
+                           f"{self.max_slots} simulators of the pool; run at most "
+                           f"{self.max_slots} episodes at once")
         claimed: set = set()
         abandoned = None   # unfinished episodes of earlier batches, oldest first (on demand)
         slots = []

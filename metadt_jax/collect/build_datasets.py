@@ -70,10 +70,9 @@ def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key,
     policy = make_policy(env, cfg, actions)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     # Checkpoints in vmapped groups of 25 (memory stays bounded with hundreds of them), fewer
-    # where the env caps the episodes running at once.
-    group = 25
-    if env.max_parallel_episodes is not None:
-        group = max(1, min(group, env.max_parallel_episodes // (n_tasks * cfg.score_episodes)))
+    # where the env caps the episodes running at once (each checkpoint runs
+    # n_tasks x score_episodes of them).
+    group = episodes_at_once(env, n_tasks * cfg.score_episodes, 25) or 25
     at_once = episodes_at_once(env, n_tasks * group, cfg.score_episodes)
 
     def score_one(params, task, key):
