@@ -8,8 +8,9 @@
   (experiments.bench_envs).
 - data: where each env's data stage (`--preset paper`) spends its time: SAC's milliseconds per
   gradient update of all tasks' agents after its compile, and the SAC stage projected from it,
-  then checkpoint scoring, the random policy's returns, the dataset rollouts and the three
-  writes, each timed once, compile included, as the stage runs them.
+  then the scoring of its checkpoints and of the random policy (one job list; its compile is
+  that of the rollout program, which the dataset rollouts reuse), the dataset rollouts and the
+  three writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
   128, K = 20, k = 5, state 20, action 6), all seeds in one program, beside a PyTorch eager
   model of the same shapes timed in the same process (skipped, with a note, without torch).
@@ -262,13 +263,13 @@ def bench_data(name: str, preset: str = "paper") -> list:
         actors)
     actor = jax.tree.map(lambda x: np.asarray(x[:, -1]), actors)
     policies = data_stage.DatasetPolicies(actor, actor, {"sac_seconds": 0.0})
-    parts = {
-        "checkpoint_scoring": lambda: data_stage.score_checkpoints(
-            env, tasks, checkpoints, cfg.sac, jax.random.key(1), cfg.data.rollout_actions),
-        "random_policy": lambda: data_stage.random_returns(env, tasks, jax.random.key(2),
-                                                           cfg.sac.random_episodes)}
-    for part, fn in parts.items():
-        rows.append({"bench": "data", "env": name, "part": part, "seconds": _timed(fn)[1]})
+    # As the stage runs them: the checkpoints and the random policy as one job list, whose
+    # call compiles the rollout program that the dataset rollouts then reuse.
+    scoring = lambda: data_stage.checkpoint_and_random_returns(
+        env, tasks, checkpoints, cfg.sac, jax.random.key(1), jax.random.key(2),
+        cfg.data.rollout_actions, data_stage.stage_batch(env, cfg.sac, cfg.data, n_tasks))
+    rows.append({"bench": "data", "env": name, "part": "scoring",
+                 "seconds": _timed(scoring)[1]})
     datasets, seconds = _timed(data_stage.rollout_datasets, env, split, cfg.sac, cfg.data,
                                policies)
     rows.append({"bench": "data", "env": name, "part": "rollouts", "seconds": seconds})

@@ -5,8 +5,7 @@ from experiments.bench import bench_data
 
 def test_data_stage_parts_are_timed():
     rows = bench_data("point_robot", "smoke")
-    assert [r["part"] for r in rows] == ["sac", "checkpoint_scoring", "random_policy",
-                                         "rollouts", "writes"]
+    assert [r["part"] for r in rows] == ["sac", "scoring", "rollouts", "writes"]
     sac = rows[0]
     # Smoke SAC: save_every 40 env steps of one env per task, one update per env step.
     assert sac["updates_per_call"] == 40 and sac["tasks"] == 50

@@ -187,17 +187,23 @@ def test_checkpoint_interval_must_fit_the_rounds():
 
 def test_capped_envs_run_the_same_episodes_in_groups():
     """An env that caps its running episodes (Meta-World: one simulator each) gets the same
-    scores, random returns and datasets, rolled out in groups below the cap."""
-    from metadt_jax.collect.build_datasets import (random_returns, rollout_datasets,
-                                                   score_checkpoints)
-    from metadt_jax.collect.rollout import episodes_at_once
+    scores, random returns and datasets, rolled out in calls below the cap."""
+    from metadt_jax.collect import build_datasets as stage
     free, capped = envs.make("point_robot"), envs.make("point_robot")
     capped.max_parallel_episodes = 7
-    assert episodes_at_once(free, 10, 100) is None and episodes_at_once(capped, 2, 3) is None
-    assert episodes_at_once(capped, 2, 5) == 3 and episodes_at_once(capped, 9, 5) == 1
     cfg = resolve("point_robot", "smoke")
     sac = dataclasses.replace(cfg.sac, score_episodes=3, random_episodes=5)
     data = dataclasses.replace(cfg.data, episodes_per_task=5)
+    # (episodes per job, jobs per call): 3 episodes a job; 2 jobs (6 episodes) under the cap
+    # of 7, else every job at once; a cap below score_episodes shortens the jobs.
+    assert stage._job_batch(free, sac, 10) == (3, 10)
+    assert stage._job_batch(capped, sac, 10) == (3, 2)
+    assert stage._job_batch(capped, dataclasses.replace(sac, score_episodes=9), 10) == (7, 1)
+    # The stage's one size: the larger job list of 2 tasks, scoring (n_ckpt jobs of 3
+    # episodes and 2 random-policy jobs per task) or datasets (2 x 2 jobs per task).
+    n_ckpt = sac.total_steps // sac.save_every
+    assert stage.stage_batch(free, sac, data, 2) == (3, 2 * max(n_ckpt + 2, 4))
+    assert stage.stage_batch(capped, sac, data, 2) == (3, 2)
     split = free.task_split()
     split = type(split)(jax.tree.map(lambda x: x[:2], split.tasks), np.arange(1),
                         np.arange(1, 2), split.seed)
@@ -205,18 +211,54 @@ def test_capped_envs_run_the_same_episodes_in_groups():
     actors = jax.vmap(lambda k: Actor(sac.hidden, 2).init(k, jnp.zeros(2)))(
         jax.random.split(jax.random.key(0), 2 * 4))
     checkpoints = jax.tree.map(lambda x: x.reshape((2, 4) + x.shape[1:]), actors)
-    # Two tasks x 3 episodes: one checkpoint at a time under the cap of 7 (else groups of 25).
-    scores = [score_checkpoints(e, tasks, checkpoints, sac, jax.random.key(1))
-              for e in (capped, free)]
-    np.testing.assert_allclose(*scores, rtol=1e-6)
-    np.testing.assert_allclose(random_returns(capped, tasks, jax.random.key(2), 5),
-                               random_returns(free, tasks, jax.random.key(2), 5), rtol=1e-6)
+    (scores, r_random), (free_scores, free_random) = (stage.checkpoint_and_random_returns(
+        e, tasks, checkpoints, sac, jax.random.key(1), jax.random.key(2))
+        for e in (capped, free))
+    np.testing.assert_allclose(scores, free_scores, rtol=1e-6)
+    np.testing.assert_allclose(r_random, free_random, rtol=1e-6)
     final = jax.tree.map(lambda x: np.asarray(x[:, -1]), checkpoints)
     policies = DatasetPolicies(final, final, {"sac_seconds": 0.0})
-    grouped, whole = (rollout_datasets(e, split, sac, data, policies) for e in (capped, free))
+    grouped, whole = (stage.rollout_datasets(e, split, sac, data, policies)
+                      for e in (capped, free))
     for kind in ("medium", "expert", "mixed"):
         # Batched matmuls of other sizes round differently: float32 error only.
         np.testing.assert_allclose(grouped[kind].observations, whole[kind].observations,
                                    rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(grouped[kind].rewards, whole[kind].rewards, rtol=1e-5,
                                    atol=1e-6)
+
+
+def test_scoring_and_datasets_share_one_compiled_rollout():
+    """At the stage's batch (`stage_batch`) the checkpoint and random-policy scores and the
+    dataset rollouts run one program, with the numbers of each part run alone."""
+    from metadt_jax.collect import build_datasets as stage
+    env = envs.make("point_robot")
+    cfg = resolve("point_robot", "smoke")
+    sac = dataclasses.replace(cfg.sac, score_episodes=2, random_episodes=3)
+    data = dataclasses.replace(cfg.data, episodes_per_task=5)
+    split = env.task_split()
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    n_tasks, n_ckpt = 50, sac.total_steps // sac.save_every
+    actors = jax.vmap(lambda k: Actor(sac.hidden, 2).init(k, jnp.zeros(2)))(
+        jax.random.split(jax.random.key(0), n_tasks * n_ckpt))
+    checkpoints = jax.tree.map(lambda x: x.reshape((n_tasks, n_ckpt) + x.shape[1:]), actors)
+    scores, r_random = stage.checkpoint_and_random_returns(
+        env, tasks, checkpoints, sac, jax.random.key(1), jax.random.key(2),
+        batch=stage.stage_batch(env, sac, data, n_tasks))
+    final = jax.tree.map(lambda x: np.asarray(x[:, -1]), checkpoints)
+    datasets = stage.rollout_datasets(env, split, sac, data, DatasetPolicies(final, final, {
+        "sac_seconds": 0.0}))
+    assert stage._episode_program(env, sac, "stochastic")._cache_size() == 1
+    assert scores.shape == (n_tasks, n_ckpt) and r_random.shape == (n_tasks,)
+    assert datasets["expert"].rewards.shape == (n_tasks, 5, env.episode_len)
+    # Checkpoint 3 of task 7 and task 7's random policy, each rolled out alone from its keys.
+    task = jax.tree.map(lambda x: x[7], tasks)
+    key = jax.random.split(jax.random.split(jax.random.key(1), n_tasks)[7], n_ckpt)[3]
+    alone = rollout_episodes(env, make_policy(env, sac), jax.tree.map(
+        lambda x: x[7, 3], checkpoints), task, key, 2)
+    np.testing.assert_allclose(scores[7, 3], alone.rewards.sum(-1).mean(), rtol=1e-5)
+    key = jax.random.split(jax.random.key(2), n_tasks)[7]
+    alone = rollout_episodes(env, random_policy(env), None, task, key, 3)
+    np.testing.assert_allclose(r_random[7], alone.rewards.sum(-1).mean(), rtol=1e-5)
+    np.testing.assert_allclose(scores, stage.score_checkpoints(env, tasks, checkpoints, sac,
+                                                               jax.random.key(1)), rtol=1e-6)

@@ -9,11 +9,12 @@ Two stages: `train_dataset_policies` (SAC, scoring, selection: minutes on a GPU)
 (seconds). The policies file travels where the datasets are too large to."""
 from __future__ import annotations
 
+import functools
 import io
 import json
 import time
 import zipfile
-from typing import Dict, NamedTuple
+from typing import Any, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +23,9 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
 from metadt_jax.checkpoint import remove
-from metadt_jax.collect.rollout import episodes_at_once, random_policy, rollout_episodes
-from metadt_jax.collect.sac import checkpoint_layout, make_policy, make_sac
+from metadt_jax.collect.rollout import (concat_jobs, episodes_of, make_job_runner, make_jobs,
+                                        run_jobs)
+from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
 from metadt_jax.errors import DatasetError
@@ -63,38 +65,114 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     return checkpoints, np.asarray(returns)
 
 
+# Episodes that one call of the rollout program runs side by side: bounds its memory (the
+# paper preset's Cheetah-Vel scoring, 50 tasks x 25 checkpoints x 10 episodes, peaked at 4.7 GB
+# on an H100 with SAC's replay buffers still held). On CPU at most 256: XLA:CPU (jax 0.10.2,
+# 2 cores) deadlocked running one program of 1,000 Cheetah-Vel or 512 Ant-Dir episodes of 200
+# steps, every thread idle and no error, with or without multi-threaded Eigen; 768 and 256
+# finished.
+MAX_EPISODES_PER_CALL = {"cpu": 256}
+
+
+def _max_episodes_per_call() -> int:
+    return MAX_EPISODES_PER_CALL.get(jax.default_backend(), 12_500)
+
+
+@functools.lru_cache(maxsize=8)
+def _episode_program(env: Env, cfg: SACConfig, actions: str):
+    """One compiled rollout program per (env, SAC actor, action mode), kept across calls: the
+    checkpoint scores, the random policy's returns and the datasets all run through it, so
+    that the data stage compiles one MJX rollout instead of three (20-25 s each on an H100,
+    experiments/results/bench_h100)."""
+    return make_job_runner(env, make_policy(env, cfg, actions))
+
+
+def _job_batch(env: Env, cfg: SACConfig, n_jobs: int) -> tuple:
+    """(episodes per job E, jobs per call J) for job lists of up to n_jobs jobs of
+    cfg.score_episodes episodes: J x E stays within MAX_EPISODES_PER_CALL (per backend) and
+    the env's cap on running episodes (Env.max_parallel_episodes)."""
+    most = _max_episodes_per_call()
+    cap = min(env.max_parallel_episodes or most, most)
+    per_job = min(cfg.score_episodes, cap)
+    return per_job, max(1, min(cap // per_job, n_jobs))
+
+
+def stage_batch(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig, n_tasks: int) -> tuple:
+    """The (E, J) of the data stage: one size for its two job lists (the checkpoints with the
+    random policy, then the datasets), so that they share one compiled program."""
+    per_job = _job_batch(env, sac_cfg, 1)[0]
+    jobs = lambda n: -(-n // per_job)
+    n_ckpt = sac_cfg.total_steps // sac_cfg.save_every
+    largest = n_tasks * max(n_ckpt * jobs(sac_cfg.score_episodes) +
+                            jobs(sac_cfg.random_episodes), 2 * jobs(data_cfg.episodes_per_task))
+    return _job_batch(env, sac_cfg, largest)
+
+
+class _Requests(NamedTuple):
+    """A rollouts of n_episodes each: `make_jobs`' arguments."""
+    params: Any         # leaves [A, ...]
+    tasks: Any          # leaves [A, ...]
+    keys: jax.Array     # [A]
+    random: jax.Array   # [A] bool
+    n_episodes: int
+
+
+def _checkpoint_requests(tasks, checkpoints, key, n_episodes: int) -> _Requests:
+    """Every checkpoint ([task, n_ckpt, ...] actors) on its own task, task-major. Keys: one
+    per task, then one per checkpoint of it."""
+    n_tasks, n_ckpt = jax.tree.leaves(checkpoints)[0].shape[:2]
+    keys = jax.vmap(lambda k: jax.random.split(k, n_ckpt))(jax.random.split(key, n_tasks))
+    flat = lambda x: x.reshape((n_tasks * n_ckpt,) + x.shape[2:])
+    per_checkpoint = lambda x: jnp.repeat(jnp.asarray(x), n_ckpt, 0)
+    return _Requests(jax.tree.map(flat, checkpoints), jax.tree.map(per_checkpoint, tasks),
+                     keys.reshape(-1), jnp.zeros(n_tasks * n_ckpt, bool), n_episodes)
+
+
+def _random_requests(env: Env, cfg: SACConfig, tasks, key) -> _Requests:
+    """The uniform-random policy on every task. Its jobs carry zero actors of the SAC actor's
+    shape (the program's input; the random jobs never act with them)."""
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    shapes = jax.eval_shape(Actor(cfg.hidden, env.act_dim).init, key, jnp.zeros(env.obs_dim))
+    unused = jax.tree.map(lambda x: jnp.zeros((n_tasks,) + x.shape, x.dtype), shapes)
+    return _Requests(unused, tasks, jax.random.split(key, n_tasks), jnp.ones(n_tasks, bool),
+                     cfg.random_episodes)
+
+
+def _mean_returns(env: Env, cfg: SACConfig, actions: str, requests, batch) -> list:
+    """Mean episode return of every rollout of each `_Requests` ([A] each), all of them one
+    job list through the cached program. `batch` = (E, J), by default sized for this list."""
+    per_job = (batch or _job_batch(env, cfg, 1))[0]
+    jobs = [make_jobs(*r[:4], r.n_episodes, per_job) for r in requests]
+    counts = np.cumsum([0] + [j.keys.shape[0] for j in jobs])
+    per_call = batch[1] if batch else _job_batch(env, cfg, int(counts[-1]))[1]
+    returns = run_jobs(_episode_program(env, cfg, actions), concat_jobs(*jobs), per_call,
+                       lambda traj: traj.rewards.sum(-1))                      # [jobs, E]
+    return [np.asarray(episodes_of(returns[a:b], r.keys.shape[0], r.n_episodes).mean(-1))
+            for r, a, b in zip(requests, counts[:-1], counts[1:])]
+
+
 def score_checkpoints(env: Env, tasks, checkpoints, cfg: SACConfig, key,
                       actions: str = "stochastic") -> np.ndarray:
-    """Mean return of every checkpoint on its own task, acting as the dataset rollouts do
-    (`actions`, see make_policy): [task, n_ckpt]."""
-    policy = make_policy(env, cfg, actions)
-    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    # Checkpoints in vmapped groups of 25 (memory stays bounded with hundreds of them), fewer
-    # where the env caps the episodes running at once (each checkpoint runs
-    # n_tasks x score_episodes of them).
-    group = episodes_at_once(env, n_tasks * cfg.score_episodes, 25) or 25
-    at_once = episodes_at_once(env, n_tasks * group, cfg.score_episodes)
-
-    def score_one(params, task, key):
-        return rollout_episodes(env, policy, params, task, key, cfg.score_episodes,
-                                at_once).rewards.sum(-1).mean()
-
-    def score_task(ckpts, task, key):
-        n_ckpt = jax.tree.leaves(ckpts)[0].shape[0]
-        return jax.lax.map(lambda c: score_one(c[0], task, c[1]),
-                           (ckpts, jax.random.split(key, n_ckpt)), batch_size=group)
-
-    return np.asarray(jax.jit(jax.vmap(score_task))(checkpoints, tasks,
-                                                    jax.random.split(key, n_tasks)))
+    """Mean return over cfg.score_episodes episodes of every checkpoint ([task, n_ckpt, ...]
+    actors) on its own task, acting as the dataset rollouts do (`actions`, see make_policy):
+    [task, n_ckpt]."""
+    n_tasks, n_ckpt = jax.tree.leaves(checkpoints)[0].shape[:2]
+    requests = _checkpoint_requests(tasks, checkpoints, key, cfg.score_episodes)
+    return _mean_returns(env, cfg, actions, [requests], None)[0].reshape(n_tasks, n_ckpt)
 
 
-def random_returns(env: Env, tasks, key, n_episodes: int) -> np.ndarray:
-    """Mean return of the uniform-random policy per task: [task]."""
-    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    at_once = episodes_at_once(env, n_tasks, n_episodes)
-    run = jax.vmap(lambda task, k: rollout_episodes(env, random_policy(env), None, task, k,
-                                                    n_episodes, at_once).rewards.sum(-1).mean())
-    return np.asarray(jax.jit(run)(tasks, jax.random.split(key, n_tasks)))
+def checkpoint_and_random_returns(env: Env, tasks, checkpoints, cfg: SACConfig, score_key,
+                                  random_key, actions: str = "stochastic",
+                                  batch: tuple | None = None) -> tuple:
+    """`score_checkpoints` and the uniform-random policy's mean return over
+    cfg.random_episodes episodes per task (R_random of App. B.2), as one job list:
+    ([task, n_ckpt], [task]). `batch`: the data stage's (E, J) (`stage_batch`)."""
+    n_tasks, n_ckpt = jax.tree.leaves(checkpoints)[0].shape[:2]
+    scores, r_random = _mean_returns(
+        env, cfg, actions, [_checkpoint_requests(tasks, checkpoints, score_key,
+                                                 cfg.score_episodes),
+                            _random_requests(env, cfg, tasks, random_key)], batch)
+    return scores.reshape(n_tasks, n_ckpt), r_random
 
 
 def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float):
@@ -165,11 +243,10 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     t_sac = time.perf_counter() - t0
     # Wall-clock of each part after SAC (compiles included): where the data stage's time goes.
     seconds, t0 = {}, time.perf_counter()
-    scores = score_checkpoints(env, tasks, checkpoints, sac_cfg, keys.score,
-                                data_cfg.rollout_actions)
-    seconds["checkpoint_scoring"], t0 = time.perf_counter() - t0, time.perf_counter()
-    r_random = random_returns(env, tasks, keys.random, sac_cfg.random_episodes)
-    seconds["random_policy"] = time.perf_counter() - t0
+    scores, r_random = checkpoint_and_random_returns(
+        env, tasks, checkpoints, sac_cfg, keys.score, keys.random, data_cfg.rollout_actions,
+        stage_batch(env, sac_cfg, data_cfg, n_tasks))
+    seconds["scoring"] = time.perf_counter() - t0
     if partial_dir is not None:
         remove(partial_dir)
     medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
@@ -195,19 +272,21 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
 def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
                      policies: DatasetPolicies) -> Dict[str, OfflineDataset]:
     """The medium, expert and mixed datasets: `data_cfg.episodes_per_task` episodes of each
-    task's Medium and Expert actor (one compiled program for both), Mixed drawn from them."""
+    task's Medium and Expert actor (through the program that scored the checkpoints), Mixed
+    drawn from them."""
     keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    policy = make_policy(env, sac_cfg, data_cfg.rollout_actions)
     both = jax.tree.map(lambda m, e: jnp.concatenate([m, e]), policies.medium, policies.expert)
     both_tasks = jax.tree.map(lambda x: jnp.concatenate([x, x]), tasks)
     both_keys = jnp.concatenate([jax.random.split(keys.medium, n_tasks),
                                  jax.random.split(keys.expert, n_tasks)])
-    at_once = episodes_at_once(env, 2 * n_tasks, data_cfg.episodes_per_task)
-    traj = jax.jit(jax.vmap(lambda p, task, k: rollout_episodes(
-        env, policy, p, task, k, data_cfg.episodes_per_task, at_once)))(both, both_tasks,
-                                                                         both_keys)
+    # The program (and call size) that scored the checkpoints, when this runs after them.
+    per_job, per_call = stage_batch(env, sac_cfg, data_cfg, n_tasks)
+    n = data_cfg.episodes_per_task
+    jobs = make_jobs(both, both_tasks, both_keys, jnp.zeros(2 * n_tasks, bool), n, per_job)
+    traj = run_jobs(_episode_program(env, sac_cfg, data_cfg.rollout_actions), jobs, per_call)
+    traj = jax.tree.map(lambda x: episodes_of(x, 2 * n_tasks, n), traj)
     trajectories = {"medium": jax.tree.map(lambda x: x[:n_tasks], traj),
                     "expert": jax.tree.map(lambda x: x[n_tasks:], traj)}
     trajectories["mixed"] = mix_episodes(trajectories["medium"], trajectories["expert"],

@@ -2,9 +2,10 @@
 by the caller, over tasks)."""
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from envs.base import Env
 
@@ -33,26 +34,74 @@ def rollout_episode(env: Env, policy: Policy, params, task, key) -> Trajectories
     return Trajectories(obs, actions, rewards, next_obs)
 
 
-def rollout_episodes(env: Env, policy: Policy, params, task, key, n_episodes: int,
-                     at_once: Optional[int] = None):
-    """n_episodes independent episodes of one task: fields [n_episodes, T, ...]. All run at
-    once (vmap), or groups of `at_once` one after another (the same episodes: each keeps its
-    key)."""
+def rollout_episodes(env: Env, policy: Policy, params, task, key, n_episodes: int):
+    """n_episodes independent episodes of one task, all at once (vmap): fields
+    [n_episodes, T, ...]. Episode i starts from key `split(key, n_episodes)[i]`."""
     keys = jax.random.split(key, n_episodes)
-    one = lambda k: rollout_episode(env, policy, params, task, k)
-    if at_once is None or at_once >= n_episodes:
-        return jax.vmap(one)(keys)
-    return jax.lax.map(one, keys, batch_size=at_once)
+    return jax.vmap(lambda k: rollout_episode(env, policy, params, task, k))(keys)
 
 
-def episodes_at_once(env: Env, copies: int, n_episodes: int) -> Optional[int]:
-    """How many of n_episodes may run at once when the rollout runs `copies` times side by side
-    (vmapped over tasks, checkpoints...): all (None) unless that exceeds the env's cap on
-    running episodes (Env.max_parallel_episodes)."""
-    cap = env.max_parallel_episodes
-    if cap is None or copies * n_episodes <= cap:
-        return None
-    return max(1, cap // copies)
+class EpisodeJobs(NamedTuple):
+    """Episodes grouped in jobs of E that share a policy and a task: what one compiled rollout
+    program runs, whoever asks for the episodes (checkpoint scores, the random policy's
+    returns, the datasets), so that they all share one compile."""
+    params: Any         # policy parameters, leaves [J, ...]
+    tasks: Any          # task parameters, leaves [J, ...]
+    keys: jax.Array     # [J, E] one key per episode
+    random: jax.Array   # [J] bool: uniform-random actions instead of the policy's
+
+
+def make_jobs(params, tasks, keys, random, n_episodes: int, per_job: int) -> EpisodeJobs:
+    """A requests of n_episodes each (params and tasks with leaves [A, ...], keys [A], random
+    [A]) as A x m jobs of `per_job` episodes, m = ceil(n_episodes / per_job), request-major.
+    Episode i of request a starts from `split(keys[a], n_episodes)[i]`, as in
+    `rollout_episodes`; the m x per_job - n_episodes extra episodes repeat the last key and
+    `episodes_of` drops them."""
+    m = -(-n_episodes // per_job)
+    episode_keys = jax.vmap(lambda k: jax.random.split(k, n_episodes))(keys)    # [A, n]
+    episode_keys = jnp.concatenate(
+        [episode_keys, jnp.repeat(episode_keys[:, -1:], m * per_job - n_episodes, 1)], 1)
+    repeat = lambda x: jnp.repeat(jnp.asarray(x), m, 0)
+    return EpisodeJobs(jax.tree.map(repeat, params), jax.tree.map(repeat, tasks),
+                       episode_keys.reshape((-1, per_job)), repeat(random))
+
+
+def episodes_of(x, n_requests: int, n_episodes: int):
+    """Per-episode results of `make_jobs`' jobs, [A x m, E, ...], as [A, n_episodes, ...]."""
+    x = x.reshape((n_requests, -1) + x.shape[2:])
+    return x[:, :n_episodes]
+
+
+def concat_jobs(*jobs: EpisodeJobs) -> EpisodeJobs:
+    return jax.tree.map(lambda *x: jnp.concatenate(x), *jobs)
+
+
+def make_job_runner(env: Env, policy: Policy) -> Callable:
+    """A compiled program: EpisodeJobs of J jobs -> Trajectories [J, E, T, ...] (J and E fix
+    its shapes). Random jobs act with `env.random_action` on the step's key, the others with
+    `policy(params, obs, key)`, so either gives what `rollout_episodes` gives it."""
+    def act(params, obs, key):
+        policy_params, random = params
+        return jnp.where(random, env.random_action(key), policy(policy_params, obs, key))
+
+    def job(params, task, keys, random):
+        return jax.vmap(lambda k: rollout_episode(env, act, (params, random), task, k))(keys)
+
+    return jax.jit(lambda jobs: jax.vmap(job)(*jobs))
+
+
+def run_jobs(runner: Callable, jobs: EpisodeJobs, per_call: int,
+             reduce: Callable = lambda traj: traj):
+    """All jobs through `runner` in calls of `per_call` jobs (the last call padded with
+    repeats of the last job, whose results are dropped): `reduce(Trajectories [per_call, E,
+    ...])` of every call, concatenated along the jobs. Every call has the same shapes, so the
+    runner compiles once."""
+    n = jobs.keys.shape[0]
+    padded = jax.tree.map(lambda x: jnp.concatenate(
+        [x, jnp.repeat(x[-1:], -n % per_call, 0)]), jobs)
+    parts = [reduce(runner(jax.tree.map(lambda x: x[i:i + per_call], padded)))
+             for i in range(0, n, per_call)]
+    return jax.tree.map(lambda *x: jnp.concatenate(x)[:n], *parts)
 
 
 def random_policy(env: Env) -> Policy:
