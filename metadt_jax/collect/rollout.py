@@ -1,5 +1,6 @@
 """Policy rollouts as one compiled program: `lax.scan` over time, vmapped over episodes (and,
-by the caller, over tasks)."""
+by the caller, over tasks). Episode jobs (`make_jobs`, `run_jobs`) put episodes of different
+policies, tasks and the uniform-random policy through one program of fixed shapes."""
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
