@@ -63,7 +63,7 @@ def test_dataset_policies_keep_the_sac_state_until_the_checkpoints_are_scored(tm
     def killed(*args, **kwargs):
         raise KeyboardInterrupt
     with monkeypatch.context() as m:
-        m.setattr(build_datasets, "score_checkpoints", killed)
+        m.setattr(build_datasets, "checkpoint_and_random_returns", killed)
         with pytest.raises(KeyboardInterrupt):
             build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False,
                                                   str(partial), 0.0)
