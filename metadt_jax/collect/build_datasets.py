@@ -71,11 +71,11 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
 # 2 cores) deadlocked running one program of 1,000 Cheetah-Vel or 512 Ant-Dir episodes of 200
 # steps, every thread idle and no error, with or without multi-threaded Eigen; 768 and 256
 # finished.
-MAX_EPISODES_PER_CALL = {"cpu": 256}
+MAX_EPISODES_PER_CALL = {"cpu": 256, "accelerator": 12_500}
 
 
 def _max_episodes_per_call() -> int:
-    return MAX_EPISODES_PER_CALL.get(jax.default_backend(), 12_500)
+    return MAX_EPISODES_PER_CALL.get(jax.default_backend(), MAX_EPISODES_PER_CALL["accelerator"])
 
 
 @functools.lru_cache(maxsize=8)

@@ -79,11 +79,13 @@ def concat_jobs(*jobs: EpisodeJobs) -> EpisodeJobs:
 
 def make_job_runner(env: Env, policy: Policy) -> Callable:
     """A compiled program: EpisodeJobs of J jobs -> Trajectories [J, E, T, ...] (J and E fix
-    its shapes). Random jobs act with `env.random_action` on the step's key, the others with
+    its shapes). Random jobs act with `random_policy` on the step's key, the others with
     `policy(params, obs, key)`, so either gives what `rollout_episodes` gives it."""
+    uniform = random_policy(env)
+
     def act(params, obs, key):
         policy_params, random = params
-        return jnp.where(random, env.random_action(key), policy(policy_params, obs, key))
+        return jnp.where(random, uniform(None, obs, key), policy(policy_params, obs, key))
 
     def job(params, task, keys, random):
         return jax.vmap(lambda k: rollout_episode(env, act, (params, random), task, k))(keys)
