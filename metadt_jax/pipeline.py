@@ -10,7 +10,7 @@ import platform
 import re
 import sys
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +21,7 @@ import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import (load_dataset_policies, rollout_datasets,
                                                save_dataset_policies, train_dataset_policies)
+from metadt_jax.compile_ahead import compile_ahead
 from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 from metadt_jax.data.sampling import reward_bin_edges, state_normalizer, target_return
@@ -179,23 +180,48 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
     return best_params, np.asarray(best_loss)
 
 
+class TransformerProgram(NamedTuple):
+    """Alg. 2's compiled programs for every seed at once, and the transformer they train."""
+    model: Any
+    init: Callable   # keys [S] -> training state [S, ...]
+    run: Callable    # (state [S, ...] (donated), data, n steps (static)) -> (state, loss [S])
+
+
+def transformer_program(cfg: RunConfig, env, data_per_seed: bool = True,
+                        dp: DataParallel = SINGLE_DEVICE) -> TransformerProgram:
+    """`train_transformers`' programs; data has a leading seed axis if `data_per_seed`."""
+    model, init, run = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
+                                          cfg.world_model.latent_dim, env.episode_len,
+                                          dp.constrain)
+
+    def init_transformers(keys):
+        return jax.vmap(init)(keys)
+
+    def train_transformers_steps(state, data, n: int):
+        return jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None))(state, data, n)
+
+    return TransformerProgram(model, jax.jit(init_transformers),
+                              jax.jit(train_transformers_steps, static_argnums=2,
+                                      donate_argnums=0))
+
+
 def train_transformers(cfg: RunConfig, env, dt_data, seeds: List[int],
                        opts: LoopOptions = LoopOptions(), data_per_seed: bool = True,
                        evaluate_test: Optional[Callable] = None,
-                       dp: DataParallel = SINGLE_DEVICE):
+                       dp: DataParallel = SINGLE_DEVICE,
+                       program: Optional[TransformerProgram] = None):
     """Alg. 2 for every seed at once. dt_data has a leading seed axis if `data_per_seed`
     (z from each seed's world model), else one copy serves every seed. With `evaluate_test`
     (params [S, ...] -> zero- and few-shot test returns [2, S]) and eval.eval_every > 0, both
     are also measured every eval_every steps (the paper's curves). Returns (params [S, ...],
     mean loss of every log interval [n_logs, S], test returns along training
-    [n_evals, 2, S]). Each batch is split over `dp`'s devices."""
+    [n_evals, 2, S]). Each batch is split over `dp`'s devices. `program`: this config's
+    `transformer_program`, when already built (and compiled ahead)."""
     mcfg, every = cfg.meta_dt, cfg.eval.eval_every
-    _, init, run = make_meta_dt_train(mcfg, env.obs_dim, env.act_dim,
-                                      cfg.world_model.latent_dim, env.episode_len, dp.constrain)
+    program = program or transformer_program(cfg, env, data_per_seed, dp)
     dt_data = dp.replicate(dt_data)
-    state = dp.replicate(jax.jit(jax.vmap(init))(seed_keys(seeds, _DT_KEY)))
-    run = jax.jit(jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None)),
-                  static_argnums=2, donate_argnums=0)
+    state = dp.replicate(program.init(seed_keys(seeds, _DT_KEY)))
+    run = program.run
     losses = jnp.full((mcfg.steps // mcfg.log_every, len(seeds)), jnp.nan)
     n_evals = mcfg.steps // every if (every and evaluate_test is not None) else 0
     curve = jnp.full((n_evals, len(MODES), len(seeds)), jnp.nan)
@@ -270,31 +296,29 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             LoopOptions(None, "", checkpoint_every_s, progress, log_dir), seconds))
     wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, cfg.split, seeds)
     wm_dir = os.path.join(model_dir, f"world_model-{wm_hash}")
-    t0 = time.perf_counter()
+    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
+    dt_dir = os.path.join(model_dir, f"transformer-{cfg.algo}-{dt_hash}")
     wm_trainer = make_world_model_train(cfg.world_model, env.obs_dim)
     wm_model = wm_trainer.model
-    if needs_world_model(cfg):
-        wm_target = jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, train_data).params),
-                                   seed_keys(seeds, _WM_KEY))
-        if has_checkpoint(wm_dir):
-            wm_params, _ = load_tree(wm_dir, wm_target, wm_hash)
-        else:
-            wm_params, best = train_world_models(cfg, env, train_data, seeds, LoopOptions(
-                wm_dir + ".partial", wm_hash, checkpoint_every_s, progress, log_dir), dp)
-            save_tree(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
-                                          "seeds": seeds})
-            remove(wm_dir + ".partial")
-    else:
-        wm_params = None
-    seconds["world_model"] = time.perf_counter() - t0
+    wm_target = (jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, train_data).params),
+                                seed_keys(seeds, _WM_KEY)) if needs_world_model(cfg) else None)
 
     prepare = lambda p, data: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
                                                     data, normalizer, env.action_high,
                                                     env.rtg_scale, reward_edges)
-    dt_model, dt_init, _ = make_meta_dt_train(cfg.meta_dt, env.obs_dim, env.act_dim,
-                                              cfg.world_model.latent_dim, env.episode_len)
-    dt_target = jax.eval_shape(jax.vmap(lambda k: dt_init(k).params), seed_keys(seeds, _DT_KEY))
-    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_model, wm_model)
+
+    @jax.jit
+    def prepare_all(wm_params, data):
+        """The transformer's training data of every seed (z from each seed's world model) or,
+        without a world model, one copy that serves every seed."""
+        if wm_params is None:
+            return prepare(None, data)
+        return jax.vmap(prepare, in_axes=(0, None))(wm_params, data)
+
+    dt_program = transformer_program(cfg, env, wm_target is not None, dp)
+    dt_target = jax.eval_shape(lambda k: dt_program.init(k).params, seed_keys(seeds, _DT_KEY))
+    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_program.model,
+                               wm_model)
     run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0, None)))
                 for m in MODES}
     # Prompt-DT / Generalized DT few-shot: the evaluated tasks' top expert trajectories
@@ -307,35 +331,62 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
         demos = tuple(jnp.asarray(getattr(expert, name)[ids[:, None], top])   # [task, N, T, ..]
                       for name in ("observations", "actions", "rewards"))
 
-    def policy_of(dt_params) -> PolicyParams:
+    def policy_of(dt_params, wm_params) -> PolicyParams:
         return PolicyParams(dt_params, wm_params,
                             jnp.broadcast_to(normalizer.mean, (n_seeds,) + normalizer.mean.shape),
                             jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
                             jnp.full(n_seeds, g_star),
                             jnp.broadcast_to(reward_edges, (n_seeds,) + reward_edges.shape))
 
+    # The transformer's programs (unless it is on disk) and the evaluation compile on a
+    # background thread while the world model trains; their inputs' shapes are known now.
+    ahead = {}
+    if dp.n_devices == 1:
+        if not has_checkpoint(dt_dir):
+            dt_data_shapes = jax.eval_shape(prepare_all, wm_target, train_data)
+            keys = seed_keys(seeds, _DT_KEY)
+            ahead["prepare"] = compile_ahead(prepare_all, wm_target, train_data)
+            ahead["init"] = compile_ahead(dt_program.init, keys)
+            ahead["run"] = compile_ahead(dt_program.run, jax.eval_shape(dt_program.init, keys),
+                                         dt_data_shapes, min(cfg.meta_dt.log_every,
+                                                             cfg.meta_dt.steps))
+        ahead["evaluation"] = compile_ahead(run_eval[cfg.mode],
+                                            jax.eval_shape(policy_of, dt_target, wm_target),
+                                            eval_tasks, eval_keys, demos)
+    wait_for = lambda *names: [ahead[n].result() for n in names if n in ahead]
+
+    t0 = time.perf_counter()
+    if wm_target is not None:
+        if has_checkpoint(wm_dir):
+            wm_params, _ = load_tree(wm_dir, wm_target, wm_hash)
+        else:
+            wm_params, best = train_world_models(cfg, env, train_data, seeds, LoopOptions(
+                wm_dir + ".partial", wm_hash, checkpoint_every_s, progress, log_dir), dp)
+            save_tree(wm_dir, wm_params, {"config_hash": wm_hash, "valid_loss": best.tolist(),
+                                          "seeds": seeds})
+            remove(wm_dir + ".partial")
+    else:
+        wm_params = None
+    seconds["world_model"] = time.perf_counter() - t0
+
     def evaluate_test(dt_params) -> np.ndarray:
         """Mean test return per mode and seed [2, S] (the training curve's points)."""
         test_only = lambda tree: jax.tree.map(lambda x: x[:len(test_ids)], tree)
         return np.stack([np.asarray(SCORES[m](run_eval[m](
-            policy_of(dt_params), test_only(eval_tasks), eval_keys,
+            policy_of(dt_params, wm_params), test_only(eval_tasks), eval_keys,
             None if demos is None else test_only(demos)))).mean(-1) for m in MODES])
 
     t0 = time.perf_counter()
-    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
-    dt_dir = os.path.join(model_dir, f"transformer-{cfg.algo}-{dt_hash}")
     if has_checkpoint(dt_dir):
         dt_params, dt_meta = load_tree(dt_dir, dt_target, dt_hash)
         losses, curve = dt_meta["loss_curve"], dt_meta["test_return_curve"]
     else:
-        if wm_params is None:   # no world model: one copy of the data serves every seed
-            dt_data = jax.jit(lambda d: prepare(None, d))(train_data)
-        else:
-            dt_data = jax.jit(jax.vmap(prepare, in_axes=(0, None)))(wm_params, train_data)
+        wait_for("prepare", "init", "run")
         dt_params, losses, curve = train_transformers(
-            cfg, env, dt_data, seeds, LoopOptions(dt_dir + ".partial", dt_hash,
-                                                  checkpoint_every_s, progress, log_dir),
-            data_per_seed=wm_params is not None, evaluate_test=evaluate_test, dp=dp)
+            cfg, env, prepare_all(wm_params, train_data), seeds,
+            LoopOptions(dt_dir + ".partial", dt_hash, checkpoint_every_s, progress, log_dir),
+            data_per_seed=wm_params is not None, evaluate_test=evaluate_test, dp=dp,
+            program=dt_program)
         losses, curve = losses.tolist(), curve.tolist()
         save_tree(dt_dir, dt_params, {"config_hash": dt_hash, "seeds": seeds,
                                       "loss_curve": losses, "test_return_curve": curve})
@@ -343,7 +394,9 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     seconds["meta_dt"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params), eval_tasks, eval_keys, demos))
+    wait_for("evaluation")
+    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params, wm_params), eval_tasks,
+                                            eval_keys, demos))
     seconds["evaluation"] = time.perf_counter() - t0
     return report(returns, losses, curve)
 

@@ -23,9 +23,10 @@ from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
 from metadt_jax.checkpoint import remove
-from metadt_jax.collect.rollout import (concat_jobs, episodes_of, make_job_runner, make_jobs,
-                                        run_jobs)
+from metadt_jax.collect.rollout import (EpisodeJobs, concat_jobs, episodes_of, make_job_runner,
+                                        make_jobs, run_jobs)
 from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
+from metadt_jax.compile_ahead import compile_ahead
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
 from metadt_jax.errors import DatasetError
@@ -106,6 +107,18 @@ def stage_batch(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig, n_tasks: 
     largest = n_tasks * max(n_ckpt * jobs(sac_cfg.score_episodes) +
                             jobs(sac_cfg.random_episodes), 2 * jobs(data_cfg.episodes_per_task))
     return _job_batch(env, sac_cfg, largest)
+
+
+def _call_shapes(env: Env, cfg: SACConfig, tasks, batch: tuple) -> EpisodeJobs:
+    """The inputs' shapes of one call of the rollout program at `batch` = (E, J): J jobs of E
+    episodes (what `run_jobs` passes it)."""
+    per_job, per_call = batch
+    actor = jax.eval_shape(Actor(cfg.hidden, env.act_dim).init, jax.random.key(0),
+                           jnp.zeros(env.obs_dim))
+    calls = lambda shape, dtype: jax.ShapeDtypeStruct((per_call,) + shape, dtype)
+    return EpisodeJobs(jax.tree.map(lambda x: calls(x.shape, x.dtype), actor),
+                       jax.tree.map(lambda x: calls(x.shape[1:], x.dtype), tasks),
+                       calls((per_job,), jax.random.key(0).dtype), calls((), jnp.bool_))
 
 
 class _Requests(NamedTuple):
@@ -238,14 +251,20 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
     config_hash = stage_hash(sac_cfg, data_cfg)
+    batch = stage_batch(env, sac_cfg, data_cfg, n_tasks)
+    # The rollout program of the scoring and the datasets compiles while SAC trains.
+    rollout_program = compile_ahead(_episode_program(env, sac_cfg, data_cfg.rollout_actions),
+                                    _call_shapes(env, sac_cfg, tasks, batch))
     checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
         partial_dir, config_hash, checkpoint_every_s, progress, log_dir))
     t_sac = time.perf_counter() - t0
-    # Wall-clock of each part after SAC (compiles included): where the data stage's time goes.
+    # Wall-clock of each part after SAC: where the data stage's time goes. "scoring" includes
+    # any wait for the rollout program's compile.
     seconds, t0 = {}, time.perf_counter()
+    rollout_program.result()
     scores, r_random = checkpoint_and_random_returns(
         env, tasks, checkpoints, sac_cfg, keys.score, keys.random, data_cfg.rollout_actions,
-        stage_batch(env, sac_cfg, data_cfg, n_tasks))
+        batch)
     seconds["scoring"] = time.perf_counter() - t0
     if partial_dir is not None:
         remove(partial_dir)

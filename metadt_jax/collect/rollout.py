@@ -90,7 +90,10 @@ def make_job_runner(env: Env, policy: Policy) -> Callable:
     def job(params, task, keys, random):
         return jax.vmap(lambda k: rollout_episode(env, act, (params, random), task, k))(keys)
 
-    return jax.jit(lambda jobs: jax.vmap(job)(*jobs))
+    def run_episode_jobs(jobs: EpisodeJobs) -> Trajectories:
+        return jax.vmap(job)(*jobs)
+
+    return jax.jit(run_episode_jobs)
 
 
 def run_jobs(runner: Callable, jobs: EpisodeJobs, per_call: int,
