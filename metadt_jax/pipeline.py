@@ -340,6 +340,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
 
     # The transformer's programs (unless it is on disk) and the evaluation compile on a
     # background thread while the world model trains; their inputs' shapes are known now.
+    # On one device only: across several, the inputs' shardings would have to match too.
     ahead = {}
     if dp.n_devices == 1:
         if not has_checkpoint(dt_dir):
