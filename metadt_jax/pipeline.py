@@ -303,17 +303,14 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     wm_target = (jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, train_data).params),
                                 seed_keys(seeds, _WM_KEY)) if needs_world_model(cfg) else None)
 
-    prepare = lambda p, data: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
-                                                    data, normalizer, env.action_high,
-                                                    env.rtg_scale, reward_edges)
-
     @jax.jit
     def prepare_all(wm_params, data):
         """The transformer's training data of every seed (z from each seed's world model) or,
         without a world model, one copy that serves every seed."""
-        if wm_params is None:
-            return prepare(None, data)
-        return jax.vmap(prepare, in_axes=(0, None))(wm_params, data)
+        prepare = lambda p: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
+                                                  data, normalizer, env.action_high,
+                                                  env.rtg_scale, reward_edges)
+        return prepare(None) if wm_params is None else jax.vmap(prepare)(wm_params)
 
     dt_program = transformer_program(cfg, env, wm_target is not None, dp)
     dt_target = jax.eval_shape(lambda k: dt_program.init(k).params, seed_keys(seeds, _DT_KEY))

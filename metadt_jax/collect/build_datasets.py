@@ -109,14 +109,18 @@ def stage_batch(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig, n_tasks: 
     return _job_batch(env, sac_cfg, largest)
 
 
+def _actor_shapes(env: Env, cfg: SACConfig):
+    """The SAC actor's parameters as jax.ShapeDtypeStruct (one actor, no leading axes)."""
+    return jax.eval_shape(Actor(cfg.hidden, env.act_dim).init, jax.random.key(0),
+                          jnp.zeros(env.obs_dim))
+
+
 def _call_shapes(env: Env, cfg: SACConfig, tasks, batch: tuple) -> EpisodeJobs:
     """The inputs' shapes of one call of the rollout program at `batch` = (E, J): J jobs of E
     episodes (what `run_jobs` passes it)."""
     per_job, per_call = batch
-    actor = jax.eval_shape(Actor(cfg.hidden, env.act_dim).init, jax.random.key(0),
-                           jnp.zeros(env.obs_dim))
     calls = lambda shape, dtype: jax.ShapeDtypeStruct((per_call,) + shape, dtype)
-    return EpisodeJobs(jax.tree.map(lambda x: calls(x.shape, x.dtype), actor),
+    return EpisodeJobs(jax.tree.map(lambda x: calls(x.shape, x.dtype), _actor_shapes(env, cfg)),
                        jax.tree.map(lambda x: calls(x.shape[1:], x.dtype), tasks),
                        calls((per_job,), jax.random.key(0).dtype), calls((), jnp.bool_))
 
@@ -145,8 +149,8 @@ def _random_requests(env: Env, cfg: SACConfig, tasks, key) -> _Requests:
     """The uniform-random policy on every task. Its jobs carry zero actors of the SAC actor's
     shape (the program's input; the random jobs never act with them)."""
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-    shapes = jax.eval_shape(Actor(cfg.hidden, env.act_dim).init, key, jnp.zeros(env.obs_dim))
-    unused = jax.tree.map(lambda x: jnp.zeros((n_tasks,) + x.shape, x.dtype), shapes)
+    unused = jax.tree.map(lambda x: jnp.zeros((n_tasks,) + x.shape, x.dtype),
+                          _actor_shapes(env, cfg))
     return _Requests(unused, tasks, jax.random.split(key, n_tasks), jnp.ones(n_tasks, bool),
                      cfg.random_episodes)
 
