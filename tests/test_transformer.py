@@ -105,3 +105,57 @@ def test_padding_gives_finite_outputs_and_masked_loss():
     target = jnp.zeros((1, 4, ACT))
     pred = jnp.ones((1, 4, ACT)).at[0, :2].set(100.0)       # padded steps carry huge errors
     np.testing.assert_allclose(masked_action_mse(pred, target, padded.mask[None]), 1.0)
+
+
+
+def _reference_forward(params, cfg, main, prompt, prompt_on):
+    """Every block at every token, written out in numpy (token layout, float32, one head or
+    more): the model's last block computes only the state tokens' rows and must match this."""
+    p = jax.tree.map(np.asarray, params["params"])
+    dense = lambda q, x: np.asarray(x) @ q["kernel"] + q["bias"]
+
+    def layer_norm(q, x):
+        mu = x.mean(-1, keepdims=True)
+        var = np.square(x - mu).mean(-1, keepdims=True)
+        return (x - mu) / np.sqrt(var + 1e-6) * q["scale"] + q["bias"]
+
+    time = p["embed_timestep"]["embedding"][np.asarray(main.timesteps)]
+    ptime = p["prompt_embed_timestep"]["embedding"][np.asarray(prompt.timesteps)]
+    main_streams = [dense(p["embed_z"], main.z), dense(p["embed_rtg"], main.rtg[:, None]),
+                    dense(p["embed_obs"], main.obs), dense(p["embed_action"], main.actions)]
+    prompt_streams = [dense(p["prompt_embed_rtg"], prompt.rtg[:, None]),
+                      dense(p["prompt_embed_obs"], prompt.obs),
+                      dense(p["prompt_embed_action"], prompt.actions)]
+    step_major = lambda streams: np.stack(streams, 1).reshape(-1, cfg.d_model)
+    x = np.concatenate([step_major([s + ptime for s in prompt_streams]),
+                        step_major([s + time for s in main_streams])])
+    key_mask = np.concatenate([np.repeat(np.asarray(prompt.mask) * prompt_on, 3),
+                               np.repeat(np.asarray(main.mask), 4)])
+    n, d, heads = x.shape[0], cfg.d_model, cfg.n_heads
+    visible = np.tril(np.ones((n, n), bool)) & (key_mask[None] > 0)
+    x = layer_norm(p["ln_embed"], x)
+    for i in range(cfg.n_layers):
+        blk = p[f"block_{i}"]
+        qkv = dense(blk["attn"]["qkv"], layer_norm(blk["ln_attn"], x))
+        q, k, v = (t.reshape(n, heads, d // heads) for t in np.split(qkv, 3, -1))
+        logits = np.where(visible[None], np.einsum("qhd,khd->hqk", q, k) / np.sqrt(d // heads),
+                          -1e9)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        w = w / w.sum(-1, keepdims=True)
+        x = x + dense(blk["attn"]["proj"], np.einsum("hqk,khd->qhd", w, v).reshape(n, d))
+        h = np.maximum(dense(blk["mlp_in"], layer_norm(blk["ln_mlp"], x)), 0.0)
+        x = x + dense(blk["mlp_out"], h)
+    states = layer_norm(p["ln_final"], x)[3 * cfg.prompt_len:].reshape(cfg.seq_len, 4, d)[:, 2]
+    return np.tanh(dense(p["action_head"], states))
+
+
+@pytest.mark.parametrize("heads", [1, 2])
+def test_outputs_match_every_block_at_every_token(heads):
+    cfg = dataclasses.replace(TINY, n_layers=3, n_heads=heads)
+    model, params = _model(cfg)
+    main, prompt = _inputs(jax.random.key(6), cfg)
+    main = main._replace(mask=jnp.array([0.0, 1.0, 1.0, 1.0]))      # a padded first step
+    for prompt_on in (1.0, 0.0):
+        np.testing.assert_allclose(model.apply(params, main, prompt, prompt_on),
+                                   _reference_forward(params, cfg, main, prompt, prompt_on),
+                                   atol=2e-5)

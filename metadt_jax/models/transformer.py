@@ -5,7 +5,8 @@ Token layout of one sample, in order (paper): prompt (R̂*, s*, a*) x k, then (z
 concatenated into the state token: 3k + 3K tokens. Without context (`use_context=False`) the
 main part is (R̂, s, a) x K as in DT. The prompt has its own embeddings; every token of a step
 gets that step's timestep embedding (no position embedding, so masking the prompt out is the
-same as removing it). Actions are read from the state tokens of the main part.
+same as removing it). Actions are read from the state tokens of the main part, which are the
+only queries of the last block.
 """
 from __future__ import annotations
 
@@ -60,17 +61,19 @@ class SelfAttention(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, mask, deterministic):
+    def __call__(self, x, mask, deterministic, rows: slice = slice(None)):
+        """x [n, d] (every token is a key) -> outputs of the query tokens x[rows] [r, d]."""
         n, d = x.shape
         hd = d // self.n_heads
         qkv = nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x)
         # One split, not three slices: its gradient is one concatenate instead of three
         # zero-pads summed (one kernel less per pad on a GPU).
         q, k, v = (t.reshape(n, self.n_heads, hd) for t in jnp.split(qkv, 3, -1))  # [n, h, hd]
+        q, mask = q[rows], mask[rows]                                # [r, h, hd], [r, n]
         logits = jnp.einsum("qhd,khd->hqk", q, k).astype(jnp.float32) / jnp.sqrt(hd)
         logits = jnp.where(mask[None], logits, _MASKED)              # softmax in float32
         weights = nn.Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)
-        out = jnp.einsum("hqk,khd->qhd", weights.astype(self.dtype), v).reshape(n, d)
+        out = jnp.einsum("hqk,khd->qhd", weights.astype(self.dtype), v).reshape(-1, d)
         return nn.Dropout(self.dropout)(nn.Dense(d, dtype=self.dtype, name="proj")(out),
                                         deterministic)
 
@@ -79,11 +82,12 @@ class Block(nn.Module):
     cfg: MetaDTConfig
 
     @nn.compact
-    def __call__(self, x, mask, deterministic):
+    def __call__(self, x, mask, deterministic, rows: slice = slice(None)):
+        """x [n, d] -> the block's outputs at the tokens x[rows] [r, d] (attending to all n)."""
         c = self.cfg
         dtype = compute_dtype(c)
-        x = x + SelfAttention(c.d_model, c.n_heads, c.dropout, dtype, name="attn")(
-            nn.LayerNorm(name="ln_attn")(x), mask, deterministic)
+        x = x[rows] + SelfAttention(c.d_model, c.n_heads, c.dropout, dtype, name="attn")(
+            nn.LayerNorm(name="ln_attn")(x), mask, deterministic, rows)
         h = nn.relu(nn.Dense(c.mlp_dim, dtype=dtype, name="mlp_in")(
             nn.LayerNorm(name="ln_mlp")(x)))
         # The residual stream stays float32.
@@ -139,8 +143,13 @@ class MetaDecisionTransformer(nn.Module):
             key_mask = jnp.concatenate([jnp.repeat(prompt.mask * prompt_on, 3), key_mask])
         x = nn.Dropout(c.dropout)(nn.LayerNorm(name="ln_embed")(tokens), deterministic)
         mask = attention_mask(key_mask)
+        # Actions are read from the K state tokens alone, so the last block computes its
+        # queries, residual and MLP at those tokens only (keys and values at all of them): the
+        # same outputs as the full block for about 1/5 less work per step.
+        state_rows = slice(n_prompt_tokens + state_slot, None, len(streams))
         for i in range(c.n_layers):
-            x = Block(c, name=f"block_{i}")(x, mask, deterministic)
-        x = nn.LayerNorm(name="ln_final")(x)
-        main_out = x[n_prompt_tokens:].reshape(main.mask.shape[0], len(streams), d)
-        return jnp.tanh(nn.Dense(self.act_dim, name="action_head")(main_out[:, state_slot]))
+            last = i == c.n_layers - 1
+            x = Block(c, name=f"block_{i}")(x, mask, deterministic,
+                                            state_rows if last else slice(None))
+        x = nn.LayerNorm(name="ln_final")(x)                         # [K, d]
+        return jnp.tanh(nn.Dense(self.act_dim, name="action_head")(x))
