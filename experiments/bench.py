@@ -8,7 +8,7 @@
   (experiments.bench_envs).
 - data: where each env's data stage (`--preset paper`) spends its time: SAC's milliseconds per
   gradient update of all tasks' agents after its compile, and the SAC stage projected from it,
-  then the scoring of its checkpoints and of the random policy (one job list; its compile is
+  with the share of SAC's time that its env steps alone take (`sac_env_steps`), then the scoring of its checkpoints and of the random policy (one job list; its compile is
   that of the rollout program, which the dataset rollouts reuse), the dataset rollouts and the
   three writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
@@ -257,6 +257,11 @@ def bench_data(name: str, preset: str = "paper") -> list:
              "tasks": n_tasks, "updates_per_call": updates, "compile_and_warmup_s": warm_s,
              "projected_s": warm_s + seconds * (cfg.sac.total_steps - done) / env_steps}]
     del sac   # the replay buffers
+    env_s = _timed(*_sac_env_steps(env, tasks, cfg.sac.envs_per_task,
+                                   env_steps // cfg.sac.envs_per_task))[1]
+    rows.append({"bench": "data", "env": name, "part": "sac_env_steps",
+                 "ms_per_iteration": 1e3 * env_s / (env_steps // cfg.sac.envs_per_task),
+                 "envs": n_tasks * cfg.sac.envs_per_task, "share_of_sac": env_s / seconds})
     n_ckpt = cfg.sac.total_steps // cfg.sac.save_every
     checkpoints = jax.tree.map(   # [task, n_ckpt, ...]: one round's actors, tiled
         lambda x: jnp.tile(x, (1, -(-n_ckpt // per_call)) + (1,) * (x.ndim - 2))[:, :n_ckpt],
@@ -284,6 +289,32 @@ def bench_data(name: str, preset: str = "paper") -> list:
     return rows
 
 
+def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
+    """(program, key): the env steps of one SAC call alone (every task's n_envs envs in lock
+    step, random actions, resets every episode as SAC does), compiled by a first call, so the
+    SAC row's time splits into stepping and updates."""
+    def one_task(key, task):
+        def episode(key, _):
+            k_reset, k_act = jax.random.split(key)
+            states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs),
+                                                              task)
+
+            def step(states, k):
+                actions = jax.vmap(env.random_action)(jax.random.split(k, n_envs))
+                states = jax.vmap(env.step)(states, actions)
+                return states, states.reward.sum()
+            steps = min(n_iterations, env.episode_len)
+            return k_act, jax.lax.scan(step, states, jax.random.split(k_act, steps))[1].sum()
+        rounds = max(n_iterations // env.episode_len, 1)
+        return jax.lax.scan(episode, key, None, rounds)[1].sum()
+
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    program = jax.jit(jax.vmap(one_task))
+    keys = jax.random.split(jax.random.key(3), n_tasks)
+    jax.block_until_ready(program(keys, tasks))
+    return program, keys, tasks
+
+
 def bench_pipeline(env: str, n_seeds: int) -> list:
     from metadt_jax.config import resolve
     from metadt_jax.pipeline import run
@@ -308,6 +339,30 @@ def bench_list(text: str) -> tuple:
 def dtype_list(text: str) -> tuple:
     from metadt_jax.config import CHOICES
     return choice_list(text, CHOICES["compute_dtype"], "dtype")
+
+
+def summary_line(r: dict) -> str:
+    """One row of the summary table."""
+    if r["bench"] == "train":
+        figure = r.get("skipped") or f"{r['steps_per_s']:,.0f} steps/s ({r['seeds']} seeds)"
+        return f"| train | {r['model']} {r['impl']} | {figure} | {r['device']} |"
+    if r["bench"] == "eval":
+        return (f"| eval | {r['mode']} {r['episodes']} episodes | {r['seconds']:.2f} s after "
+                f"compile ({r['compile_and_first_s']:.1f} s first call) | {r['device']} |")
+    if r["bench"] == "data":
+        if r["part"] == "sac":
+            figure = f"{r['ms_per_update']:.3f} ms per update, {r['projected_s']:.0f} s projected"
+        elif r["part"] == "sac_env_steps":
+            figure = (f"{r['ms_per_iteration']:.2f} ms per step of {r['envs']} envs, "
+                      f"{r['share_of_sac']:.0%} of SAC")
+        else:
+            figure = f"{r['seconds']:.1f} s"
+        return f"| data | {r['env']} {r['part'].replace('_', ' ')} | {figure} | {r['device']} |"
+    if r["bench"] == "pipeline":
+        return (f"| pipeline | {r['env']} {r['mode']} | {r['wall_s']:.0f} s "
+                f"{r['stage_seconds']} | {r['device']} |")
+    return (f"| envs | {r['env']} batch {r['batch']} | {r['project_steps_per_s']:,.0f} vs "
+            f"raw {r['raw_mjx_steps_per_s']:,.0f} steps/s | {r['device']} |")
 
 
 def main(argv=None) -> int:
@@ -356,23 +411,7 @@ def main(argv=None) -> int:
         emit(bench_pipeline(args.pipeline, args.seeds))
     print("\n| bench | what | figure | device |\n|---|---|---|---|")
     for r in rows:
-        if r["bench"] == "train":
-            figure = r.get("skipped") or f"{r['steps_per_s']:,.0f} steps/s ({r['seeds']} seeds)"
-            print(f"| train | {r['model']} {r['impl']} | {figure} | {r['device']} |")
-        elif r["bench"] == "eval":
-            print(f"| eval | {r['mode']} {r['episodes']} episodes | {r['seconds']:.2f} s after "
-                  f"compile ({r['compile_and_first_s']:.1f} s first call) | {r['device']} |")
-        elif r["bench"] == "data":
-            figure = (f"{r['ms_per_update']:.3f} ms per update, {r['projected_s']:.0f} s "
-                      f"projected" if r["part"] == "sac" else f"{r['seconds']:.1f} s")
-            print(f"| data | {r['env']} {r['part'].replace('_', ' ')} | {figure} | "
-                  f"{r['device']} |")
-        elif r["bench"] == "pipeline":
-            print(f"| pipeline | {r['env']} {r['mode']} | {r['wall_s']:.0f} s "
-                  f"{r['stage_seconds']} | {r['device']} |")
-        else:
-            print(f"| envs | {r['env']} batch {r['batch']} | {r['project_steps_per_s']:,.0f} vs "
-                  f"raw {r['raw_mjx_steps_per_s']:,.0f} steps/s | {r['device']} |")
+        print(summary_line(r))
     return 0
 
 
