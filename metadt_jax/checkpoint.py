@@ -38,9 +38,14 @@ def _storable(tree):
 
 
 def _abstract(x):
+    """The restore target of one leaf, placed on this process's default device unless the
+    target leaf carries a sharding: orbax would otherwise put it on the device named in the
+    checkpoint, which fails where that device does not exist (a GPU run's tree on a CPU)."""
+    sharding = getattr(x, "sharding", None) or jax.sharding.SingleDeviceSharding(
+        jax.devices()[0])
     if _is_key(x):
-        return jax.ShapeDtypeStruct(x.shape + (2,), "uint32")
-    return jax.ShapeDtypeStruct(() if x.size == 0 else x.shape, x.dtype)
+        return jax.ShapeDtypeStruct(x.shape + (2,), "uint32", sharding=sharding)
+    return jax.ShapeDtypeStruct(() if x.size == 0 else x.shape, x.dtype, sharding=sharding)
 
 
 def _rebuild(target, x):

@@ -40,3 +40,19 @@ def test_unfinished_save_is_not_a_checkpoint(tmp_path):
     (d / "tree").mkdir(parents=True)          # a save killed before meta.json
     assert not has_checkpoint(str(d))
     assert load_partial(str(d), _tree(), "abc") is None
+
+
+def test_checkpoint_made_on_another_device_restores_here(tmp_path):
+    """A GPU run's checkpoint names its device (cuda:0) in orbax's sharding file; restoring it
+    on a machine without that device (a CPU) places every leaf on this machine's device."""
+    d = tmp_path / "ckpt"
+    save_tree(str(d), _tree(), {"config_hash": "abc"})
+    sharding_file = d / "tree" / "_sharding"
+    here = jax.devices()[0]
+    text = sharding_file.read_text()
+    assert f'"device_str": "{here}"' in text or here.platform in text
+    sharding_file.write_text(text.replace(f"{here.platform}:{here.id}", "cuda:0"))
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _tree())
+    tree, _ = load_tree(str(d), abstract, "abc")
+    np.testing.assert_array_equal(tree["w"], _tree()["w"])
+    assert tree["w"].devices() == {here}
