@@ -11,8 +11,11 @@ from typing import Optional
 
 class Progress:
     def __init__(self, stage: str, total: int, unit: str = "steps", enabled: bool = True,
-                 stream=None, log_dir: Optional[str] = None):
+                 stream=None, log_dir: Optional[str] = None, resumed_at: int = 0):
+        """`resumed_at`: units already done when this process took the stage over (a resumed
+        run), which the rate and ETA leave out."""
         self.stage, self.total, self.unit, self.enabled = stage, total, unit, enabled
+        self.resumed_at = resumed_at
         self.stream = stream or sys.stderr
         self.start = time.perf_counter()
         self.log_dir = log_dir
@@ -28,7 +31,7 @@ class Progress:
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.start
-        rate = done / elapsed if elapsed > 0 else 0.0
+        rate = (done - self.resumed_at) / elapsed if elapsed > 0 else 0.0
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         extra = "".join(f" {k} {v:.4g}" for k, v in metrics.items())
         print(f"[{self.stage}] {done}/{self.total} {self.unit} {100 * done / self.total:5.1f}% "

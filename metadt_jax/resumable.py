@@ -68,7 +68,7 @@ def run_resumable(stage: str, total: int, chunk: int, carry, advance: Advance,
         if restored is not None:
             carry, meta = restored
             done = int(meta["done"])
-    bar = Progress(stage, total, unit, opts.progress, log_dir=opts.log_dir)
+    bar = Progress(stage, total, unit, opts.progress, log_dir=opts.log_dir, resumed_at=done)
     if done:
         bar.note(f"resuming at {done}/{total} {unit} from {partial_dir}")
     last_save, save_seconds = time.perf_counter(), 0.0

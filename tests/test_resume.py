@@ -128,3 +128,15 @@ def test_sigterm_in_the_last_chunk_keeps_the_finished_stage(tmp_path):
     assert float(run_resumable("stage", 4, 2, {"x": jnp.zeros(())}, advance, opts)["x"]) == 4.0
     assert calls == [0, 2]                          # nothing ran again
     assert signal.getsignal(signal.SIGTERM) is handler   # restored
+
+
+def test_a_resumed_stage_reports_the_rate_of_its_own_steps(monkeypatch):
+    """A stage resumed at 90 of 100 steps that runs 6 steps in 2 s reports 3 steps/s (not
+    96 / 2 = 48) and an ETA from that rate (4 steps left: 1 s)."""
+    import io
+    clock = iter([0.0, 2.0, 2.0])
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    out = io.StringIO()
+    bar = progress.Progress("stage", 100, stream=out, resumed_at=90)
+    bar.update(96)
+    assert "[stage] 96/100 steps  96.0% 3.0 steps/s ETA 1s" in out.getvalue()
