@@ -8,9 +8,10 @@
   (experiments.bench_envs).
 - data: where each env's data stage (`--preset paper`) spends its time: SAC's milliseconds per
   gradient update of all tasks' agents after its compile, and the SAC stage projected from it,
-  with the share of SAC's time that its env steps alone take (`sac_env_steps`), then the scoring of its checkpoints and of the random policy (one job list; its compile is
-  that of the rollout program, which the dataset rollouts reuse), the dataset rollouts and the
-  three writes, each timed once, as the stage runs them.
+  with the share of SAC's time that its env steps alone take (`sac_env_steps`); then the
+  scoring of its checkpoints and of the random policy (one job list; its compile is that of
+  the rollout program, which the dataset rollouts reuse), the dataset rollouts and the three
+  writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
   128, K = 20, k = 5, state 20, action 6), all seeds in one program, beside a PyTorch eager
   model of the same shapes timed in the same process (skipped, with a note, without torch).
@@ -290,12 +291,12 @@ def bench_data(name: str, preset: str = "paper") -> list:
 
 
 def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
-    """(program, key): the env steps of one SAC call alone (every task's n_envs envs in lock
-    step, random actions, resets every episode as SAC does), compiled by a first call, so the
-    SAC row's time splits into stepping and updates."""
+    """(program, keys, tasks), compiled by a first call: the env steps of one SAC call alone
+    (every task's n_envs envs in lock step, random actions, a reset every episode as in SAC),
+    so the SAC row's time splits into stepping and updates."""
     def one_task(key, task):
         def episode(key, _):
-            k_reset, k_act = jax.random.split(key)
+            key, k_reset, k_act = jax.random.split(key, 3)
             states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs),
                                                               task)
 
@@ -304,7 +305,7 @@ def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
                 states = jax.vmap(env.step)(states, actions)
                 return states, states.reward.sum()
             steps = min(n_iterations, env.episode_len)
-            return k_act, jax.lax.scan(step, states, jax.random.split(k_act, steps))[1].sum()
+            return key, jax.lax.scan(step, states, jax.random.split(k_act, steps))[1].sum()
         rounds = max(n_iterations // env.episode_len, 1)
         return jax.lax.scan(episode, key, None, rounds)[1].sum()
 
