@@ -291,23 +291,18 @@ def bench_data(name: str, preset: str = "paper") -> list:
 
 
 def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
-    """(program, keys, tasks), compiled by a first call: the env steps of one SAC call alone
-    (every task's n_envs envs in lock step, random actions, a reset every episode as in SAC),
-    so the SAC row's time splits into stepping and updates."""
-    def one_task(key, task):
-        def episode(key, _):
-            key, k_reset, k_act = jax.random.split(key, 3)
-            states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs),
-                                                              task)
+    """(program, keys, tasks), compiled by a first call: the env steps of one SAC call alone,
+    as `rollout_episodes` of the uniform-random policy (every task's n_envs envs in lock step
+    for n_iterations steps, a multiple of the episode length), so the SAC row's time splits
+    into stepping and updates."""
+    from metadt_jax.collect.rollout import random_policy, rollout_episodes
+    uniform = random_policy(env)
 
-            def step(states, k):
-                actions = jax.vmap(env.random_action)(jax.random.split(k, n_envs))
-                states = jax.vmap(env.step)(states, actions)
-                return states, states.reward.sum()
-            steps = min(n_iterations, env.episode_len)
-            return key, jax.lax.scan(step, states, jax.random.split(k_act, steps))[1].sum()
-        rounds = max(n_iterations // env.episode_len, 1)
-        return jax.lax.scan(episode, key, None, rounds)[1].sum()
+    def one_task(key, task):
+        def episode_round(key, _):
+            key, k_round = jax.random.split(key)
+            return key, rollout_episodes(env, uniform, None, task, k_round, n_envs).rewards.sum()
+        return jax.lax.scan(episode_round, key, None, n_iterations // env.episode_len)[1].sum()
 
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     program = jax.jit(jax.vmap(one_task))
