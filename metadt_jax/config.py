@@ -50,8 +50,9 @@ class DatasetConfig:
     medium_high: float = 1 / 2
     mixed_expert_fraction: float = 0.3
     # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
-    # policy (the original code; with the fixed entropy ratio 0.2 of Table 4 its action noise
-    # costs Cheetah-Vel experts ~30 return), "deterministic" takes tanh(mean).
+    # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
+    # original's MuJoCo and Meta-World data, and their presets here; with the fixed entropy
+    # ratio 0.2 of Table 4, sampling costs Cheetah-Vel experts ~30 return).
     rollout_actions: str = "stochastic"
     seed: int = 0                  # seed of SAC and of the rollouts
 
@@ -227,6 +228,11 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
 }
 
 
+# The original's dataset rollouts (get_datasets.py) act on the SAC policy's mode tanh(mean) on
+# the MuJoCo and Meta-World envs and sample it on Point-Robot only; the paper says neither, and
+# its figures come from those data. Every preset of an env generates its data the same way.
+_MODE_ACTIONS = dict(rollout_actions="deterministic")
+
 # Shared by the MuJoCo and Meta-World presets (K = 20, k = 5 as in the paper, small width).
 _CPU_TRANSFORMER = dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
                         d_model=64, mlp_dim=256, batch_size=32, log_every=250)
@@ -255,6 +261,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
             # tasks (17 of 50 took the first checkpoint).
             "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
                         envs_per_task=50, updates_per_iteration=50),
+            "data": _MODE_ACTIONS,
             "world_model": dict(steps=50000, valid_every=2500),
             # Mixed precision (float32 parameters, softmax and residual stream): these runs are
             # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
@@ -266,7 +273,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
                         batch_size=64, score_episodes=2, random_episodes=4),
-            "data": dict(episodes_per_task=10),
+            "data": dict(episodes_per_task=10, **_MODE_ACTIONS),
             "world_model": dict(steps=2000, valid_every=500, batch_size=256),
             "meta_dt": _CPU_TRANSFORMER,
             "eval": dict(zero_shot_episodes=2, few_shot_episodes=3, train_tasks_evaluated=2),
@@ -274,7 +281,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
         "smoke": {
             "sac": dict(total_steps=400, warmup_steps=200, save_every=200, hidden=32,
                         batch_size=32, score_episodes=1, random_episodes=1),
-            "data": dict(episodes_per_task=4),
+            "data": dict(episodes_per_task=4, **_MODE_ACTIONS),
             **_SMOKE_LEARNERS,
         },
     }
@@ -297,14 +304,14 @@ def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
     return {
         "paper": {
             "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000),
-            "data": dict(episodes_per_task=300),
+            "data": dict(episodes_per_task=300, **_MODE_ACTIONS),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=500000),
         },
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=1000, hidden=64,
                         batch_size=64, score_episodes=1, random_episodes=2),
-            "data": dict(episodes_per_task=6),
+            "data": dict(episodes_per_task=6, **_MODE_ACTIONS),
             "world_model": dict(steps=1000, valid_every=500, batch_size=256),
             "meta_dt": _CPU_TRANSFORMER,
             "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=2),
@@ -312,7 +319,7 @@ def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
         "smoke": {
             "sac": dict(total_steps=1000, warmup_steps=500, save_every=500, hidden=32,
                         batch_size=32, score_episodes=1, random_episodes=1),
-            "data": dict(episodes_per_task=2),
+            "data": dict(episodes_per_task=2, **_MODE_ACTIONS),
             **_SMOKE_LEARNERS,
         },
     }

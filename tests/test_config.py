@@ -48,6 +48,20 @@ def test_paper_presets_for_expert_and_mixed_follow_table_6():
         resolve("cheetah_dir", "default", dataset="medium").meta_dt
 
 
+def test_dataset_rollouts_act_as_the_originals_did_per_env():
+    # get_datasets.py: select_action(state, evaluate) with evaluate False on Point-Robot only,
+    # i.e. sampled actions there and the mode tanh(mean) on MuJoCo and Meta-World, in every
+    # preset; --set still chooses.
+    for preset in ("paper", "default", "smoke"):
+        assert resolve("point_robot", preset).data.rollout_actions == "stochastic"
+        for env in ("cheetah_vel", "cheetah_dir", "ant_dir", "ant_dir_ood", "hopper_param",
+                    "walker_param", "reach", "sweep", "door_lock"):
+            assert resolve(env, preset).data.rollout_actions == "deterministic", (env, preset)
+    assert resolve("cheetah_vel", "smoke").data.episodes_per_task == 4
+    c = resolve("cheetah_vel", "paper", overrides={"data": {"rollout_actions": "stochastic"}})
+    assert c.data.rollout_actions == "stochastic"
+
+
 def test_algorithms_are_configs_of_one_backbone():
     base = resolve("point_robot", "smoke").meta_dt
     dt = resolve("point_robot", "smoke", algo="dt").meta_dt

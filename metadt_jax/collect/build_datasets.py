@@ -1,8 +1,9 @@
 """Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint whose normalised
 return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high], Expert = the
 final (converged) policy, Mixed = the first (1 - f) of the medium and the first f of the expert
-episodes of each task. Trajectories sample the stochastic policy (the original code), or take
-its mode with `data.rollout_actions="deterministic"`.
+episodes of each task. Trajectories sample the stochastic policy (`data.rollout_actions=
+"stochastic"`, the original's Point-Robot data) or take its mode ("deterministic", the
+original's MuJoCo and Meta-World data and the presets of those envs).
 
 Two stages: `train_dataset_policies` (SAC, scoring, selection: minutes on a GPU) gives a small
 `DatasetPolicies` (the chosen actors), and `rollout_datasets` rolls the datasets out of it
