@@ -17,8 +17,9 @@
   model of the same shapes timed in the same process (skipped, with a note, without torch).
 - eval: seconds for 5 test tasks x 5 episodes x `--seeds` seeds after compile, and the
   compile time, for zero-shot and few-shot.
-- --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds (every stage's
-  wall-clock from its results.json).
+- --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds, both modes as a
+  sweep runs them (each run's wall-clock and stage seconds from its results.json, and the
+  total).
 Every row carries the device and, on accelerators, the peak device memory so far.
 """
 from __future__ import annotations
@@ -33,6 +34,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
                                    positive_int, positive_int_list)
@@ -311,20 +313,36 @@ def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
     return program, keys, tasks
 
 
-def bench_pipeline(env: str, n_seeds: int) -> list:
-    from metadt_jax.config import resolve
-    from metadt_jax.pipeline import run
-    rows = []
+def bench_pipeline(env: str, n_seeds: int, preset: str = "paper") -> list:
+    """Meta-DT's whole pipeline on `env` as a sweep of both modes runs it: on a fresh cache
+    (datasets, models, persistent XLA programs), the first mode's run trains every stage and
+    compiles the second's evaluation ahead; the second loads the models and evaluates. A row
+    per mode (wall-clock, stage seconds, test return) and one with the total."""
+    from metadt_jax.config import MODES, resolve
+    from metadt_jax.pipeline import run, use_compilation_cache
+    rows, previous_cache = [], jax.config.jax_compilation_cache_dir
     with tempfile.TemporaryDirectory() as tmp:
-        for algo, mode in (("meta_dt", "zero_shot"), ("meta_dt", "few_shot")):
-            cfg = resolve(env, "paper", algo=algo, mode=mode, num_seeds=n_seeds)
-            t0 = time.perf_counter()
-            results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False)
-            rows.append({"bench": "pipeline", "env": env, "mode": mode, "seeds": n_seeds,
-                         "wall_s": time.perf_counter() - t0,
-                         "stage_seconds": results["stage_seconds"],
-                         "test_return": results["test_return_mean"],
-                         "test_return_se": results["test_return_se"]})
+        # JAX opens its persistent cache at a process's first compile (an earlier bench's,
+        # say): reopen it in the fresh cache, and the previous one afterwards.
+        use_compilation_cache(f"{tmp}/cache")
+        compilation_cache.reset_cache()
+        try:
+            start = time.perf_counter()
+            for i, mode in enumerate(MODES):
+                cfg = resolve(env, preset, algo="meta_dt", mode=mode, num_seeds=n_seeds)
+                t0 = time.perf_counter()
+                results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False,
+                              later_modes=MODES[i + 1:])
+                rows.append({"bench": "pipeline", "env": env, "mode": mode, "seeds": n_seeds,
+                             "wall_s": time.perf_counter() - t0,
+                             "stage_seconds": results["stage_seconds"],
+                             "test_return": results["test_return_mean"],
+                             "test_return_se": results["test_return_se"]})
+            rows.append({"bench": "pipeline", "env": env, "mode": "total", "seeds": n_seeds,
+                         "wall_s": time.perf_counter() - start})
+        finally:
+            jax.config.update("jax_compilation_cache_dir", previous_cache)
+            compilation_cache.reset_cache()
     return rows
 
 
@@ -355,8 +373,9 @@ def summary_line(r: dict) -> str:
             figure = f"{r['seconds']:.1f} s"
         return f"| data | {r['env']} {r['part'].replace('_', ' ')} | {figure} | {r['device']} |"
     if r["bench"] == "pipeline":
-        return (f"| pipeline | {r['env']} {r['mode']} | {r['wall_s']:.0f} s "
-                f"{r['stage_seconds']} | {r['device']} |")
+        stages = ", ".join(f"{k} {v:.0f} s" for k, v in r.get("stage_seconds", {}).items())
+        return (f"| pipeline | {r['env']} {r['mode']} ({r['seeds']} seeds) | {r['wall_s']:.0f} s"
+                f"{f' ({stages})' if stages else ''} | {r['device']} |")
     return (f"| envs | {r['env']} batch {r['batch']} | {r['project_steps_per_s']:,.0f} vs "
             f"raw {r['raw_mjx_steps_per_s']:,.0f} steps/s | {r['device']} |")
 

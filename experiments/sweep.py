@@ -18,6 +18,7 @@ train_tasks (15, 30, 45 training tasks); the OOD Ant-Dir split is the env `ant_d
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -84,6 +85,14 @@ def is_finished(path: str, cfg) -> bool:
         return False
 
 
+def later_modes(later_cells: List[Tuple[Cell, object]], cfg, root: str) -> List[str]:
+    """Modes of the unfinished later cells that run `cfg` in another mode (they load its
+    models and only evaluate, so their evaluations can compile while this cell trains)."""
+    return [cell.mode for cell, other in later_cells
+            if dataclasses.replace(other, mode=cfg.mode) == cfg
+            and not is_finished(cell.path(root), other)]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -113,7 +122,7 @@ def main(argv=None) -> int:
         use_compilation_cache(args.cache)
         use_concurrent_gpu_schedule()
         states = {}
-        for cell, cfg in cells:
+        for i, (cell, cfg) in enumerate(cells):
             path = cell.path(args.out)
             if is_finished(path, cfg):
                 states[cell.name()] = "finished earlier"
@@ -121,7 +130,8 @@ def main(argv=None) -> int:
                 continue
             t0 = time.perf_counter()
             results = run(cfg, path, cache=args.cache, progress=not args.quiet,
-                          checkpoint_every_s=args.checkpoint_every)
+                          checkpoint_every_s=args.checkpoint_every,
+                          later_modes=later_modes(cells[i + 1:], cfg, args.out))
             states[cell.name()] = "ran"
             print(f"[sweep] {cell.name()}: test return {results['test_return_mean']:.2f} ± "
                   f"{results['test_return_se']:.2f} ({time.perf_counter() - t0:.0f} s)",

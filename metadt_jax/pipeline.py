@@ -10,7 +10,7 @@ import platform
 import re
 import sys
 import time
-from typing import Any, Callable, Dict, List, NamedTuple, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -248,11 +248,15 @@ def needs_world_model(cfg: RunConfig) -> bool:
 
 
 def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True,
-        checkpoint_every_s: float = 30.0, devices: int = 1) -> dict:
+        checkpoint_every_s: float = 30.0, devices: int = 1,
+        later_modes: Sequence[str] = ()) -> dict:
     """Runs every stage of `cfg` that has no saved output yet and writes out_dir/results.json.
     Long stages save their state every `checkpoint_every_s` seconds; rerunning after a kill
     continues from there. World-model and Meta-DT batches are split over `devices` devices
-    (0 = all; data parallel, metadt_jax.parallel)."""
+    (0 = all; data parallel, metadt_jax.parallel). `later_modes`: the modes this config runs
+    in next (a sweep's following cells); the DT family's evaluations in those modes compile in
+    the background too, so that with the persistent XLA cache (`use_compilation_cache`) those
+    runs, which load the trained models and only evaluate, find them compiled."""
     check_output_dir(out_dir)
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
                                  ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
@@ -348,9 +352,10 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             ahead["run"] = compile_ahead(dt_program.run, jax.eval_shape(dt_program.init, keys),
                                          dt_data_shapes, min(cfg.meta_dt.log_every,
                                                              cfg.meta_dt.steps))
-        ahead["evaluation"] = compile_ahead(run_eval[cfg.mode],
-                                            jax.eval_shape(policy_of, dt_target, wm_target),
-                                            eval_tasks, eval_keys, demos)
+        policy_shapes = jax.eval_shape(policy_of, dt_target, wm_target)
+        for mode in [cfg.mode] + [m for m in later_modes if m != cfg.mode]:
+            ahead[f"evaluation {mode}"] = compile_ahead(run_eval[mode], policy_shapes,
+                                                        eval_tasks, eval_keys, demos)
     wait_for = lambda *names: [ahead[n].result() for n in names if n in ahead]
 
     t0 = time.perf_counter()
@@ -392,10 +397,11 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     seconds["meta_dt"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    wait_for("evaluation")
+    wait_for(f"evaluation {cfg.mode}")
     returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params, wm_params), eval_tasks,
                                             eval_keys, demos))
     seconds["evaluation"] = time.perf_counter() - t0
+    wait_for(*[f"evaluation {m}" for m in later_modes])   # in the XLA cache before we return
     return report(returns, losses, curve)
 
 

@@ -1,6 +1,10 @@
 """experiments.bench's data-stage breakdown on a tiny config (the figures themselves come from
 the device machine; here: every part is timed and SAC's projection adds up)."""
-from experiments.bench import bench_data, summary_line
+import logging
+
+import jax
+
+from experiments.bench import bench_data, bench_pipeline, summary_line
 
 
 def test_data_stage_parts_are_timed():
@@ -20,3 +24,32 @@ def test_data_stage_parts_are_timed():
     lines = [summary_line(dict(r, device="cpu")) for r in rows]
     assert lines[0].startswith("| data | point_robot sac | ") and "projected" in lines[0]
     assert "ms per step of 50 envs" in lines[1] and lines[2].endswith(" s | cpu |")
+
+
+def test_pipeline_bench_runs_both_modes_and_the_second_finds_its_evaluation_compiled():
+    # The persistent XLA cache logs its hits at DEBUG. Every program is cached here: the smoke
+    # programs may compile faster than the default 1 s threshold.
+    messages = []
+    handler = logging.Handler(logging.DEBUG)
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("jax._src.compiler")
+    level, min_compile_s = logger.level, jax.config.jax_persistent_cache_min_compile_time_secs
+    cache_dir = jax.config.jax_compilation_cache_dir
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        rows = bench_pipeline("point_robot", 1, preset="smoke")
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
+    assert [r["mode"] for r in rows] == ["zero_shot", "few_shot", "total"]
+    assert rows[2]["wall_s"] >= rows[0]["wall_s"] + rows[1]["wall_s"]
+    # Its few-shot evaluation was compiled during the first run, into the persistent cache.
+    assert any("cache hit for 'jit_few_shot'" in m for m in messages), \
+        [m for m in messages if "few_shot" in m]
+    line = summary_line(dict(rows[0], device="cpu"))
+    assert line.startswith("| pipeline | point_robot zero_shot (1 seeds) | ") and "meta_dt" in line
+    assert summary_line(dict(rows[2], device="cpu")).endswith(" s | cpu |")
+    assert jax.config.jax_compilation_cache_dir == cache_dir   # the bench's cache is closed

@@ -49,10 +49,13 @@ def test_a_program_compiled_ahead_runs_without_compiling_again():
 
 def test_pipeline_compiles_its_later_programs_while_earlier_stages_run(tmp_path):
     cfg = resolve("point_robot", "smoke", num_seeds=2)
+    # later_modes: a sweep's next cell evaluates these models few-shot; its program compiles
+    # here too (for the persistent XLA cache), also on the background thread.
     with lowerings() as counts:
-        results = run(cfg, str(tmp_path / "out"), cache=str(tmp_path / "cache"), progress=False)
+        results = run(cfg, str(tmp_path / "out"), cache=str(tmp_path / "cache"), progress=False,
+                      later_modes=("few_shot",))
     for name in ("jit(run_episode_jobs)", "jit(prepare_all)", "jit(init_transformers)",
-                 "jit(train_transformers_steps)", "jit(zero_shot)"):
+                 "jit(train_transformers_steps)", "jit(zero_shot)", "jit(few_shot)"):
         assert counts[("ahead", name)] == 1, name
         assert counts[("MainThread", name)] == 0, name
     assert not [name for thread, name in counts if thread == "MainThread" and "shot" in name]

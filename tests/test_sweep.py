@@ -2,9 +2,12 @@
 import json
 import os
 
-from experiments.sweep import main
+import argparse
 
-ARGS = ["--envs", "point_robot", "--algos", "dt,wo_prompt", "--modes", "zero_shot",
+from experiments.sweep import later_modes, main, plan
+
+# One training (dt), evaluated in both modes: the second cell loads the first's models.
+ARGS = ["--envs", "point_robot", "--algos", "dt", "--modes", "zero_shot,few_shot",
         "--preset", "smoke", "--quiet"]
 
 
@@ -12,8 +15,8 @@ def test_sweep_runs_cells_and_resumes(tmp_path, capsys):
     out, cache = str(tmp_path / "sweep"), str(tmp_path / "cache")
     argv = ARGS + ["--out", out, "--cache", cache]
     assert main(argv) == 0
-    cells = [os.path.join(out, "point_robot", "medium", algo, "zero_shot", "results.json")
-             for algo in ("dt", "wo_prompt")]
+    cells = [os.path.join(out, "point_robot", "medium", "dt", mode, "results.json")
+             for mode in ("zero_shot", "few_shot")]
     assert all(os.path.exists(c) for c in cells)
     index = json.load(open(os.path.join(out, "sweep.json")))
     assert [c["state"] for c in index["cells"]] == ["ran", "ran"]
@@ -25,7 +28,7 @@ def test_sweep_runs_cells_and_resumes(tmp_path, capsys):
     assert main(argv) == 0
     log = capsys.readouterr().out
     assert "point_robot medium dt zero_shot: finished earlier, not rerun" in log
-    assert "point_robot medium wo_prompt zero_shot: test return" in log
+    assert "point_robot medium dt few_shot: test return" in log
     assert os.path.getmtime(cells[0]) == mtime and open(cells[0]).read() == first
     assert os.path.exists(cells[1])
     # A cell whose config changed is not "finished": --set changes every cell.
@@ -42,3 +45,18 @@ def test_bad_cell_fails_before_any_run(tmp_path, capsys):
     assert not out.exists()
     assert main(["--envs", "point_robot", "--study", "depth", "--out", str(out)]) == 2
     assert "unknown study 'depth'" in capsys.readouterr().err
+
+
+def test_a_cell_knows_the_later_cells_that_only_evaluate_its_models(tmp_path):
+    args = argparse.Namespace(envs="point_robot", datasets="medium", algos="meta_dt,dt",
+                              modes="zero_shot,few_shot", study=None, preset="smoke", seed=0,
+                              num_seeds=1)
+    cells = plan(args, {})
+    assert [later_modes(cells[i + 1:], cfg, str(tmp_path)) for i, (_, cfg) in
+            enumerate(cells)] == [["few_shot"], [], ["few_shot"], []]
+    # A finished later cell needs nothing compiled.
+    (cell, cfg) = cells[1]
+    os.makedirs(cell.path(str(tmp_path)))
+    with open(os.path.join(cell.path(str(tmp_path)), "results.json"), "w") as f:
+        json.dump({"config": cfg.to_dict()}, f)
+    assert later_modes(cells[1:], cells[0][1], str(tmp_path)) == []
