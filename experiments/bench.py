@@ -313,11 +313,11 @@ def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
     return program, keys, tasks
 
 
-def bench_pipeline(env: str, n_seeds: int, preset: str = "paper") -> list:
-    """Meta-DT's whole pipeline on `env` as a sweep of both modes runs it: on a fresh cache
-    (datasets, models, persistent XLA programs), the first mode's run trains every stage and
-    compiles the second's evaluation ahead; the second loads the models and evaluates. A row
-    per mode (wall-clock, stage seconds, test return) and one with the total."""
+def bench_pipeline(env: str, n_seeds: int) -> list:
+    """Meta-DT's whole pipeline on `env` (--preset paper) as a sweep of both modes runs it: on
+    a fresh cache (datasets, models, persistent XLA programs), the first mode's run trains
+    every stage and compiles the second's evaluation ahead; the second loads the models and
+    evaluates. A row per mode (wall-clock, stage seconds, test return) and one with the total."""
     from metadt_jax.config import MODES, resolve
     from metadt_jax.pipeline import run, use_compilation_cache
     rows, previous_cache = [], jax.config.jax_compilation_cache_dir
@@ -329,7 +329,7 @@ def bench_pipeline(env: str, n_seeds: int, preset: str = "paper") -> list:
         try:
             start = time.perf_counter()
             for i, mode in enumerate(MODES):
-                cfg = resolve(env, preset, algo="meta_dt", mode=mode, num_seeds=n_seeds)
+                cfg = resolve(env, "paper", algo="meta_dt", mode=mode, num_seeds=n_seeds)
                 t0 = time.perf_counter()
                 results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False,
                               later_modes=MODES[i + 1:])

@@ -1,10 +1,6 @@
 """experiments.bench's data-stage breakdown on a tiny config (the figures themselves come from
 the device machine; here: every part is timed and SAC's projection adds up)."""
-import logging
-
-import jax
-
-from experiments.bench import bench_data, bench_pipeline, summary_line
+from experiments.bench import bench_data, summary_line
 
 
 def test_data_stage_parts_are_timed():
@@ -26,30 +22,12 @@ def test_data_stage_parts_are_timed():
     assert "ms per step of 50 envs" in lines[1] and lines[2].endswith(" s | cpu |")
 
 
-def test_pipeline_bench_runs_both_modes_and_the_second_finds_its_evaluation_compiled():
-    # The persistent XLA cache logs its hits at DEBUG. Every program is cached here: the smoke
-    # programs may compile faster than the default 1 s threshold.
-    messages = []
-    handler = logging.Handler(logging.DEBUG)
-    handler.emit = lambda record: messages.append(record.getMessage())
-    logger = logging.getLogger("jax._src.compiler")
-    level, min_compile_s = logger.level, jax.config.jax_persistent_cache_min_compile_time_secs
-    cache_dir = jax.config.jax_compilation_cache_dir
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    try:
-        rows = bench_pipeline("point_robot", 1, preset="smoke")
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(level)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
-    assert [r["mode"] for r in rows] == ["zero_shot", "few_shot", "total"]
-    assert rows[2]["wall_s"] >= rows[0]["wall_s"] + rows[1]["wall_s"]
-    # Its few-shot evaluation was compiled during the first run, into the persistent cache.
-    assert any("cache hit for 'jit_few_shot'" in m for m in messages), \
-        [m for m in messages if "few_shot" in m]
-    line = summary_line(dict(rows[0], device="cpu"))
-    assert line.startswith("| pipeline | point_robot zero_shot (1 seeds) | ") and "meta_dt" in line
-    assert summary_line(dict(rows[2], device="cpu")).endswith(" s | cpu |")
-    assert jax.config.jax_compilation_cache_dir == cache_dir   # the bench's cache is closed
+def test_pipeline_rows_read_as_summary_lines():
+    row = {"bench": "pipeline", "env": "cheetah_vel", "mode": "zero_shot", "seeds": 5,
+           "wall_s": 612.4, "stage_seconds": {"datasets": 420.2, "meta_dt": 330.0},
+           "device": "gpu"}
+    assert summary_line(row) == ("| pipeline | cheetah_vel zero_shot (5 seeds) | 612 s "
+                                 "(datasets 420 s, meta_dt 330 s) | gpu |")
+    total = {"bench": "pipeline", "env": "cheetah_vel", "mode": "total", "seeds": 5,
+             "wall_s": 650.0, "device": "gpu"}
+    assert summary_line(total) == "| pipeline | cheetah_vel total (5 seeds) | 650 s | gpu |"

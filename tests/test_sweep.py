@@ -1,8 +1,12 @@
 """experiments.sweep: cells run once, a rerun skips finished cells, bad input fails first."""
+import argparse
+import contextlib
 import json
+import logging
 import os
 
-import argparse
+import jax
+from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.sweep import later_modes, main, plan
 
@@ -11,10 +15,40 @@ ARGS = ["--envs", "point_robot", "--algos", "dt", "--modes", "zero_shot,few_shot
         "--preset", "smoke", "--quiet"]
 
 
+@contextlib.contextmanager
+def persistent_cache_log():
+    """The persistent XLA cache's hit and miss lines (JAX logs them at DEBUG), with the cache
+    reopened (JAX opens it at a process's first compile, long past in a test session) and
+    every program cached (the smoke programs may compile in under the 1 s threshold)."""
+    messages = []
+    handler = logging.Handler(logging.DEBUG)
+    handler.emit = lambda record: messages.append(record.getMessage())
+    logger = logging.getLogger("jax._src.compiler")
+    level, min_compile_s = logger.level, jax.config.jax_persistent_cache_min_compile_time_secs
+    cache_dir = jax.config.jax_compilation_cache_dir
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    compilation_cache.reset_cache()
+    try:
+        yield messages
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        compilation_cache.reset_cache()
+
+
 def test_sweep_runs_cells_and_resumes(tmp_path, capsys):
     out, cache = str(tmp_path / "sweep"), str(tmp_path / "cache")
     argv = ARGS + ["--out", out, "--cache", cache]
-    assert main(argv) == 0
+    with persistent_cache_log() as messages:
+        assert main(argv) == 0
+    # The few-shot cell only evaluates the zero-shot cell's models; that cell compiled its
+    # evaluation too, so the few-shot cell found it in the persistent cache.
+    assert any("cache hit for 'jit_few_shot'" in m for m in messages), \
+        [m for m in messages if "few_shot" in m]
     cells = [os.path.join(out, "point_robot", "medium", "dt", mode, "results.json")
              for mode in ("zero_shot", "few_shot")]
     assert all(os.path.exists(c) for c in cells)
