@@ -43,31 +43,31 @@ def persistent_cache_log():
 def test_sweep_runs_cells_and_resumes(tmp_path, capsys):
     out, cache = str(tmp_path / "sweep"), str(tmp_path / "cache")
     argv = ARGS + ["--out", out, "--cache", cache]
-    with persistent_cache_log() as messages:
+    with persistent_cache_log() as messages:   # the sweeps below open their --cache's
         assert main(argv) == 0
-    # The few-shot cell only evaluates the zero-shot cell's models; that cell compiled its
-    # evaluation too, so the few-shot cell found it in the persistent cache.
-    assert any("cache hit for 'jit_few_shot'" in m for m in messages), \
-        [m for m in messages if "few_shot" in m]
-    cells = [os.path.join(out, "point_robot", "medium", "dt", mode, "results.json")
-             for mode in ("zero_shot", "few_shot")]
-    assert all(os.path.exists(c) for c in cells)
-    index = json.load(open(os.path.join(out, "sweep.json")))
-    assert [c["state"] for c in index["cells"]] == ["ran", "ran"]
-    first = open(cells[0]).read()
-    mtime = os.path.getmtime(cells[0])
-    # An interrupted sweep: the second cell's results are gone; the rerun redoes only it.
-    os.remove(cells[1])
-    capsys.readouterr()
-    assert main(argv) == 0
-    log = capsys.readouterr().out
-    assert "point_robot medium dt zero_shot: finished earlier, not rerun" in log
-    assert "point_robot medium dt few_shot: test return" in log
-    assert os.path.getmtime(cells[0]) == mtime and open(cells[0]).read() == first
-    assert os.path.exists(cells[1])
-    # A cell whose config changed is not "finished": --set changes every cell.
-    assert main(argv + ["--set", "eval.zero_shot_episodes=1"]) == 0
-    assert json.load(open(cells[0]))["config"]["eval"]["zero_shot_episodes"] == 1
+        # The few-shot cell only evaluates the zero-shot cell's models; that cell compiled
+        # its evaluation too, so the few-shot cell found it in the persistent cache.
+        assert any("cache hit for 'jit_few_shot'" in m for m in messages), \
+            [m for m in messages if "few_shot" in m]
+        cells = [os.path.join(out, "point_robot", "medium", "dt", mode, "results.json")
+                 for mode in ("zero_shot", "few_shot")]
+        assert all(os.path.exists(c) for c in cells)
+        index = json.load(open(os.path.join(out, "sweep.json")))
+        assert [c["state"] for c in index["cells"]] == ["ran", "ran"]
+        first = open(cells[0]).read()
+        mtime = os.path.getmtime(cells[0])
+        # An interrupted sweep: the second cell's results are gone; the rerun redoes only it.
+        os.remove(cells[1])
+        capsys.readouterr()
+        assert main(argv) == 0
+        log = capsys.readouterr().out
+        assert "point_robot medium dt zero_shot: finished earlier, not rerun" in log
+        assert "point_robot medium dt few_shot: test return" in log
+        assert os.path.getmtime(cells[0]) == mtime and open(cells[0]).read() == first
+        assert os.path.exists(cells[1])
+        # A cell whose config changed is not "finished": --set changes every cell.
+        assert main(argv + ["--set", "eval.zero_shot_episodes=1"]) == 0
+        assert json.load(open(cells[0]))["config"]["eval"]["zero_shot_episodes"] == 1
 
 
 def test_bad_cell_fails_before_any_run(tmp_path, capsys):
