@@ -17,6 +17,7 @@ from typing import Any, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from metadt_jax.errors import CheckpointError
@@ -38,20 +39,32 @@ def _storable(tree):
 
 
 def _abstract(x):
-    """The restore target of one leaf, placed on this process's default device unless the
-    target leaf carries a sharding: orbax would otherwise put it on the device named in the
-    checkpoint, which fails where that device does not exist (a GPU run's tree on a CPU)."""
-    sharding = getattr(x, "sharding", None) or jax.sharding.SingleDeviceSharding(
-        jax.devices()[0])
+    """The restore target of one leaf: a host (numpy) array, so a tree restores on any machine
+    whatever device its checkpoint names (a GPU run's tree on a CPU); `_placement` then puts
+    it on a device."""
     if _is_key(x):
-        return jax.ShapeDtypeStruct(x.shape + (2,), "uint32", sharding=sharding)
-    return jax.ShapeDtypeStruct(() if x.size == 0 else x.shape, x.dtype, sharding=sharding)
+        return np.empty(x.shape + (2,), np.uint32)
+    return np.empty(() if x.size == 0 else x.shape, x.dtype)
+
+
+def _placement(target):
+    """Where a restored leaf goes: onto the target's sharding where that is fixed (a committed
+    array, or a ShapeDtypeStruct naming one, as in data-parallel runs), else onto the default
+    device uncommitted, as a freshly computed array is. jit tells the two apart, so only then
+    do programs compiled for the fresh inputs (compile_ahead, the persistent XLA cache) serve
+    restored ones: a resumed stage or a run whose models come from disk compiles nothing
+    again."""
+    sharding = getattr(target, "sharding", None)
+    if sharding is None or not getattr(target, "committed", True):
+        return jnp.asarray
+    return lambda x: jax.device_put(x, sharding)
 
 
 def _rebuild(target, x):
-    if _is_key(target):
-        return jax.random.wrap_key_data(x)
-    return jnp.zeros(target.shape, target.dtype) if target.size == 0 else x
+    if target.size == 0 and not _is_key(target):
+        return jnp.zeros(target.shape, target.dtype)
+    x = _placement(target)(x)
+    return jax.random.wrap_key_data(x) if _is_key(target) else x
 
 
 def save_tree(directory: str, tree, meta: dict) -> None:
@@ -96,6 +109,13 @@ def load_tree(directory: str, target, expected_hash: str) -> Tuple[Any, dict]:
     except Exception as err:  # orbax raises many types for a damaged or mismatched tree
         raise CheckpointError(f"checkpoint {directory} cannot be restored for this config "
                               f"({type(err).__name__}: {str(err)[:160]})") from None
+    # Host targets take the saved shapes as they are: compare them with this config's.
+    for (path, want), got in zip(jax.tree_util.tree_leaves_with_path(abstract),
+                                 jax.tree.leaves(raw)):
+        if np.shape(got) != want.shape:
+            raise CheckpointError(f"checkpoint {directory} cannot be restored for this config "
+                                  f"({jax.tree_util.keystr(path)} is saved with shape "
+                                  f"{np.shape(got)}, this config needs {want.shape})")
     tree = jax.tree.map(_rebuild, target, raw)
     return tree, meta
 

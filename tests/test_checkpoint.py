@@ -56,3 +56,19 @@ def test_checkpoint_made_on_another_device_restores_here(tmp_path):
     tree, _ = load_tree(str(d), abstract, "abc")
     np.testing.assert_array_equal(tree["w"], _tree()["w"])
     assert tree["w"].devices() == {here}
+
+
+def test_a_restored_tree_runs_the_programs_compiled_for_fresh_inputs(tmp_path):
+    # jit keys its programs on whether each input is committed to a device: a restored leaf
+    # lands uncommitted, as a freshly computed one, unless the target fixes its sharding.
+    d = str(tmp_path / "ckpt")
+    fresh = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
+    save_tree(d, fresh, {"config_hash": "abc"})
+    restored, _ = load_tree(d, jax.eval_shape(lambda: fresh), "abc")
+    assert not any(x.committed for x in jax.tree.leaves(restored))
+    program = jax.jit(lambda t: t["w"] @ t["b"])
+    np.testing.assert_array_equal(np.asarray(program(restored)), np.asarray(program(fresh)))
+    assert program._cache_size() == 1
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=here), fresh)
+    assert all(x.committed for x in jax.tree.leaves(load_tree(d, target, "abc")[0]))
