@@ -34,7 +34,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
                                    positive_int, positive_int_list)
@@ -319,30 +318,22 @@ def bench_pipeline(env: str, n_seeds: int) -> list:
     every stage and compiles the second's evaluation ahead; the second loads the models and
     evaluates. A row per mode (wall-clock, stage seconds, test return) and one with the total."""
     from metadt_jax.config import MODES, resolve
-    from metadt_jax.pipeline import run, use_compilation_cache
-    rows, previous_cache = [], jax.config.jax_compilation_cache_dir
-    with tempfile.TemporaryDirectory() as tmp:
-        # JAX opens its persistent cache at a process's first compile (an earlier bench's,
-        # say): reopen it in the fresh cache, and the previous one afterwards.
-        use_compilation_cache(f"{tmp}/cache")
-        compilation_cache.reset_cache()
-        try:
-            start = time.perf_counter()
-            for i, mode in enumerate(MODES):
-                cfg = resolve(env, "paper", algo="meta_dt", mode=mode, num_seeds=n_seeds)
-                t0 = time.perf_counter()
-                results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False,
-                              later_modes=MODES[i + 1:])
-                rows.append({"bench": "pipeline", "env": env, "mode": mode, "seeds": n_seeds,
-                             "wall_s": time.perf_counter() - t0,
-                             "stage_seconds": results["stage_seconds"],
-                             "test_return": results["test_return_mean"],
-                             "test_return_se": results["test_return_se"]})
-            rows.append({"bench": "pipeline", "env": env, "mode": "total", "seeds": n_seeds,
-                         "wall_s": time.perf_counter() - start})
-        finally:
-            jax.config.update("jax_compilation_cache_dir", previous_cache)
-            compilation_cache.reset_cache()
+    from metadt_jax.pipeline import compilation_cache_of, run
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp, compilation_cache_of(f"{tmp}/cache"):
+        start = time.perf_counter()
+        for i, mode in enumerate(MODES):
+            cfg = resolve(env, "paper", algo="meta_dt", mode=mode, num_seeds=n_seeds)
+            t0 = time.perf_counter()
+            results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False,
+                          later_modes=MODES[i + 1:])
+            rows.append({"bench": "pipeline", "env": env, "mode": mode, "seeds": n_seeds,
+                         "wall_s": time.perf_counter() - t0,
+                         "stage_seconds": results["stage_seconds"],
+                         "test_return": results["test_return_mean"],
+                         "test_return_se": results["test_return_se"]})
+        rows.append({"bench": "pipeline", "env": env, "mode": "total", "seeds": n_seeds,
+                     "wall_s": time.perf_counter() - start})
     return rows
 
 

@@ -5,6 +5,7 @@ otherwise. Seeds are a leading axis: `num_seeds` seeds train and evaluate in one
 program. Only this module knows every stage."""
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import re
@@ -15,6 +16,7 @@ from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import jaxlib
+from jax.experimental.compilation_cache import compilation_cache
 import numpy as np
 
 import envs
@@ -65,6 +67,21 @@ def use_compilation_cache(cache: str) -> None:
     12.8 s, and one MJX step alone compiles for 26-68 s there."""
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.abspath(cache), "xla"))
+
+
+@contextlib.contextmanager
+def compilation_cache_of(cache: str):
+    """`use_compilation_cache(cache)` inside the block, also where this process has compiled
+    before (JAX opens its cache at a process's first compile, and would keep that one); the
+    previous cache afterwards."""
+    previous = jax.config.jax_compilation_cache_dir
+    use_compilation_cache(cache)
+    compilation_cache.reset_cache()
+    try:
+        yield
+    finally:
+        jax.config.update("jax_compilation_cache_dir", previous)
+        compilation_cache.reset_cache()
 
 
 # Independent kernels of one CUDA graph (a training step's weight and input gradients, say) run

@@ -6,9 +6,9 @@ import logging
 import os
 
 import jax
-from jax.experimental.compilation_cache import compilation_cache
 
 from experiments.sweep import later_modes, main, plan
+from metadt_jax.pipeline import compilation_cache_of
 
 # One training (dt), evaluated in both modes: the second cell loads the first's models.
 ARGS = ["--envs", "point_robot", "--algos", "dt", "--modes", "zero_shot,few_shot",
@@ -16,34 +16,31 @@ ARGS = ["--envs", "point_robot", "--algos", "dt", "--modes", "zero_shot,few_shot
 
 
 @contextlib.contextmanager
-def persistent_cache_log():
-    """The persistent XLA cache's hit and miss lines (JAX logs them at DEBUG), with the cache
-    reopened (JAX opens it at a process's first compile, long past in a test session) and
-    every program cached (the smoke programs may compile in under the 1 s threshold)."""
+def persistent_cache_log(cache: str):
+    """The persistent XLA cache's hit and miss lines (JAX logs them at DEBUG), with the sweep's
+    cache open (`compilation_cache_of`: JAX opened one long ago in a test session) and every
+    program cached (the smoke programs may compile in under the 1 s threshold)."""
     messages = []
     handler = logging.Handler(logging.DEBUG)
     handler.emit = lambda record: messages.append(record.getMessage())
     logger = logging.getLogger("jax._src.compiler")
     level, min_compile_s = logger.level, jax.config.jax_persistent_cache_min_compile_time_secs
-    cache_dir = jax.config.jax_compilation_cache_dir
     logger.addHandler(handler)
     logger.setLevel(logging.DEBUG)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    compilation_cache.reset_cache()
     try:
-        yield messages
+        with compilation_cache_of(cache):
+            yield messages
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        compilation_cache.reset_cache()
 
 
 def test_sweep_runs_cells_and_resumes(tmp_path, capsys):
     out, cache = str(tmp_path / "sweep"), str(tmp_path / "cache")
     argv = ARGS + ["--out", out, "--cache", cache]
-    with persistent_cache_log() as messages:   # the sweeps below open their --cache's
+    with persistent_cache_log(cache) as messages:   # the sweeps below use this --cache
         assert main(argv) == 0
         # The few-shot cell only evaluates the zero-shot cell's models; that cell compiled
         # its evaluation too, so the few-shot cell found it in the persistent cache.
