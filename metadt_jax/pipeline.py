@@ -28,7 +28,7 @@ from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 from metadt_jax.data.sampling import reward_bin_edges, state_normalizer, target_return
 from metadt_jax.errors import ConfigError, NonFiniteError
-from metadt_jax.evaluate import (PolicyParams, few_shot_score, make_evaluator,
+from metadt_jax.evaluate import (Evaluator, PolicyParams, few_shot_score, make_evaluator,
                                  needs_expert_demos)
 from metadt_jax.io import write_json
 from metadt_jax.parallel import SINGLE_DEVICE, DataParallel, data_parallel
@@ -264,6 +264,82 @@ def needs_world_model(cfg: RunConfig) -> bool:
     return m.use_context or (m.use_prompt and m.prompt_selection != "random")
 
 
+class TaskData(NamedTuple):
+    """A run's view of its dataset: the task split and the statistics the policy takes from
+    training tasks only."""
+    train_ids: np.ndarray
+    test_ids: np.ndarray
+    train_data: Dict[str, jax.Array]   # the training tasks' episodes, [task, episode, T, ...]
+    normalizer: Any                    # state normalizer (mean, std [obs_dim])
+    target_return: float               # G*
+    reward_edges: jax.Array            # [bins + 1]
+
+
+def task_data(cfg: RunConfig, dataset: OfflineDataset) -> TaskData:
+    train_ids, test_ids = dataset.train_ids, dataset.test_ids
+    if cfg.split.train_tasks:
+        train_ids = train_ids[:cfg.split.train_tasks]
+    train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
+    return TaskData(train_ids, test_ids, train_data, state_normalizer(train_data["observations"]),
+                    target_return(train_data["rewards"], cfg.eval.target_return),
+                    reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins))
+
+
+def model_dir(cache: str, cfg: RunConfig, dataset: OfflineDataset) -> str:
+    return os.path.join(cache, "models",
+                        f"{cfg.env}-{cfg.dataset}-{dataset.metadata['generator']['hash']}")
+
+
+class DTModels(NamedTuple):
+    """A DT-family config's two models: where they are saved (hash-named folders of
+    `model_dir`), their parameters' shapes for every seed, and the programs that use them."""
+    wm_hash: str
+    wm_dir: str
+    dt_hash: str
+    dt_dir: str
+    wm_trainer: Any                 # make_world_model_train's (model, init, ...)
+    wm_target: Any                  # world-model parameters [S, ...] as shapes; None if unused
+    dt_program: TransformerProgram
+    dt_target: Any                  # transformer parameters [S, ...] as shapes
+    evaluator: Evaluator
+
+
+def dt_models(cfg: RunConfig, env, data: TaskData, folder: str, data_hash: str,
+              seeds: List[int], dp: DataParallel = SINGLE_DEVICE) -> DTModels:
+    wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, cfg.split, seeds)
+    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
+    wm_trainer = make_world_model_train(cfg.world_model, env.obs_dim)
+    wm_target = (jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, data.train_data).params),
+                                seed_keys(seeds, _WM_KEY)) if needs_world_model(cfg) else None)
+    dt_program = transformer_program(cfg, env, wm_target is not None, dp)
+    dt_target = jax.eval_shape(lambda k: dt_program.init(k).params, seed_keys(seeds, _DT_KEY))
+    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_program.model,
+                               wm_trainer.model)
+    return DTModels(wm_hash, os.path.join(folder, f"world_model-{wm_hash}"), dt_hash,
+                    os.path.join(folder, f"transformer-{cfg.algo}-{dt_hash}"), wm_trainer,
+                    wm_target, dt_program, dt_target, evaluator)
+
+
+def policy_params(dt_params, wm_params, data: TaskData, n_seeds: int) -> PolicyParams:
+    """Every seed's PolicyParams (leading axis S), the statistics shared by all seeds."""
+    every_seed = lambda x: jnp.broadcast_to(x, (n_seeds,) + jnp.shape(x))
+    return PolicyParams(dt_params, wm_params, every_seed(data.normalizer.mean),
+                        every_seed(data.normalizer.std),
+                        jnp.full(n_seeds, data.target_return), every_seed(data.reward_edges))
+
+
+def expert_demos(cfg: RunConfig, env, cache: str, task_ids: np.ndarray):
+    """Prompt-DT / Generalized DT few-shot: the tasks' top expert trajectories (their
+    protocol; no other algorithm reads test-task data), (observations, actions, rewards)
+    [task, N, T, ...]; None for the other algorithms."""
+    if not needs_expert_demos(cfg.meta_dt):
+        return None
+    expert = load_dataset(dataset_path(cache, cfg, "expert"), env=env, dataset_type="expert")
+    top = np.argsort(-expert.episode_returns()[task_ids], 1)[:, :cfg.meta_dt.demo_trajectories]
+    return tuple(jnp.asarray(getattr(expert, name)[task_ids[:, None], top])
+                 for name in ("observations", "actions", "rewards"))
+
+
 def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True,
         checkpoint_every_s: float = 30.0, devices: int = 1,
         later_modes: Sequence[str] = ()) -> dict:
@@ -285,76 +361,47 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     log_dir = os.path.join(out_dir, "logs")   # CSV + TensorBoard, written while stages run
     dataset = ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)
     seconds["datasets"] = time.perf_counter() - t0
-    train_ids, test_ids = dataset.train_ids, dataset.test_ids
-    if cfg.split.train_tasks:
-        train_ids = train_ids[:cfg.split.train_tasks]
-    train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
-    # Statistics for the policy come from training tasks only.
-    normalizer = state_normalizer(train_data["observations"])
-    g_star = target_return(train_data["rewards"], cfg.eval.target_return)
-    reward_edges = reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins)
-
+    data = task_data(cfg, dataset)
+    train_ids, test_ids, train_data = data.train_ids, data.test_ids, data.train_data
     data_hash = dataset.metadata["generator"]["hash"]
-    model_dir = os.path.join(cache, "models", f"{cfg.env}-{cfg.dataset}-{data_hash}")
+    folder = model_dir(cache, cfg, dataset)
     # Evaluation (Alg. 4 / 5): test tasks and the evaluated training tasks in one batch, one
     # compiled program per mode.
     n_seeds = len(seeds)
     split = env.task_split()
     train_eval_ids = train_ids[:cfg.eval.train_tasks_evaluated]
-    eval_tasks = jax.tree.map(jnp.asarray, split.select(np.concatenate([test_ids,
-                                                                          train_eval_ids])))
+    eval_ids = np.concatenate([test_ids, train_eval_ids])
+    eval_tasks = jax.tree.map(jnp.asarray, split.select(eval_ids))
     eval_keys = seed_keys(seeds, _EVAL_KEY)
     report = lambda returns, losses, curve: _write_results(
         cfg, out_dir, dataset, train_ids, test_ids, train_eval_ids, returns, losses, curve,
-        seconds, g_star, dp.n_devices)
+        seconds, data.target_return, dp.n_devices)
     if cfg.td is not None:   # CORRO / CSRO: their own stages (metadt_jax/baselines)
         if dp.n_devices > 1:
             raise ConfigError(f"--devices splits DT-family batches; {cfg.algo} trains on one "
                               "device (use --devices 1)")
         from metadt_jax.baselines.pipeline import train_and_evaluate
         return report(*train_and_evaluate(
-            cfg, env, train_data, eval_tasks, len(test_ids), seeds, model_dir, data_hash,
+            cfg, env, train_data, eval_tasks, len(test_ids), seeds, folder, data_hash,
             LoopOptions(None, "", checkpoint_every_s, progress, log_dir), seconds))
-    wm_hash = stage_hash(data_hash, cfg.dataset, cfg.world_model, cfg.split, seeds)
-    wm_dir = os.path.join(model_dir, f"world_model-{wm_hash}")
-    dt_hash = stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
-    dt_dir = os.path.join(model_dir, f"transformer-{cfg.algo}-{dt_hash}")
-    wm_trainer = make_world_model_train(cfg.world_model, env.obs_dim)
-    wm_model = wm_trainer.model
-    wm_target = (jax.eval_shape(jax.vmap(lambda k: wm_trainer.init(k, train_data).params),
-                                seed_keys(seeds, _WM_KEY)) if needs_world_model(cfg) else None)
+    models = dt_models(cfg, env, data, folder, data_hash, seeds, dp)
+    wm_hash, wm_dir, dt_hash, dt_dir = models.wm_hash, models.wm_dir, models.dt_hash, models.dt_dir
+    wm_model, wm_target = models.wm_trainer.model, models.wm_target
+    dt_program, dt_target = models.dt_program, models.dt_target
 
     @jax.jit
-    def prepare_all(wm_params, data):
+    def prepare_all(wm_params, episodes):
         """The transformer's training data of every seed (z from each seed's world model) or,
         without a world model, one copy that serves every seed."""
         prepare = lambda p: prepare_training_data(cfg.meta_dt, cfg.world_model, wm_model, p,
-                                                  data, normalizer, env.action_high,
-                                                  env.rtg_scale, reward_edges)
+                                                  episodes, data.normalizer, env.action_high,
+                                                  env.rtg_scale, data.reward_edges)
         return prepare(None) if wm_params is None else jax.vmap(prepare)(wm_params)
 
-    dt_program = transformer_program(cfg, env, wm_target is not None, dp)
-    dt_target = jax.eval_shape(lambda k: dt_program.init(k).params, seed_keys(seeds, _DT_KEY))
-    evaluator = make_evaluator(env, cfg.world_model, cfg.meta_dt, cfg.eval, dt_program.model,
-                               wm_model)
-    run_eval = {m: jax.jit(jax.vmap(getattr(evaluator, m), in_axes=(0, None, 0, None)))
+    run_eval = {m: jax.jit(jax.vmap(getattr(models.evaluator, m), in_axes=(0, None, 0, None)))
                 for m in MODES}
-    # Prompt-DT / Generalized DT few-shot: the evaluated tasks' top expert trajectories
-    # (their protocol; no other algorithm reads test-task data).
-    demos = None
-    if needs_expert_demos(cfg.meta_dt):
-        expert = load_dataset(dataset_path(cache, cfg, "expert"), env=env, dataset_type="expert")
-        ids = np.concatenate([test_ids, train_eval_ids])
-        top = np.argsort(-expert.episode_returns()[ids], 1)[:, :cfg.meta_dt.demo_trajectories]
-        demos = tuple(jnp.asarray(getattr(expert, name)[ids[:, None], top])   # [task, N, T, ..]
-                      for name in ("observations", "actions", "rewards"))
-
-    def policy_of(dt_params, wm_params) -> PolicyParams:
-        return PolicyParams(dt_params, wm_params,
-                            jnp.broadcast_to(normalizer.mean, (n_seeds,) + normalizer.mean.shape),
-                            jnp.broadcast_to(normalizer.std, (n_seeds,) + normalizer.std.shape),
-                            jnp.full(n_seeds, g_star),
-                            jnp.broadcast_to(reward_edges, (n_seeds,) + reward_edges.shape))
+    demos = expert_demos(cfg, env, cache, eval_ids)
+    policy_of = lambda dt_params, wm_params: policy_params(dt_params, wm_params, data, n_seeds)
 
     # The transformer's programs (unless it is on disk) and the evaluation compile on a
     # background thread while the world model trains; their inputs' shapes are known now.
@@ -420,6 +467,67 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     seconds["evaluation"] = time.perf_counter() - t0
     wait_for(*[f"evaluation {m}" for m in later_modes])   # in the XLA cache before we return
     return report(returns, losses, curve)
+
+
+class TrainedPolicy(NamedTuple):
+    """A finished DT-family run's agent (`load_trained`): every seed's parameters stacked on
+    axis 0, for `evaluator`'s pure functions. For instance, zero-shot on the test tasks:
+
+        trained = load_trained(resolve("point_robot", "paper", num_seeds=5), cache="cache")
+        tasks = trained.tasks(trained.test_ids)
+        returns = jax.jit(jax.vmap(trained.evaluator.zero_shot, in_axes=(0, None, 0, None)))(
+            trained.params, tasks, trained.eval_keys, None)  # [S, task, episode]
+
+    `demos` is that last argument (None but for Prompt-DT's and Generalized DT's few-shot,
+    which read the evaluated tasks' expert trajectories): `expert_demos(cfg, env, cache, ids)`.
+    """
+    env: Any
+    evaluator: Evaluator
+    params: PolicyParams        # [S, ...]
+    seeds: List[int]
+    train_ids: np.ndarray
+    test_ids: np.ndarray
+
+    def tasks(self, ids):
+        """The task parameters of task ids `ids` ([n] arrays), as the evaluator takes them."""
+        return jax.tree.map(jnp.asarray, self.env.task_split().select(np.asarray(ids)))
+
+    @property
+    def eval_keys(self) -> jax.Array:
+        """The run's own evaluation keys [S]: with its task list (the test tasks, then the
+        first eval.train_tasks_evaluated training tasks) they give its results.json returns."""
+        return seed_keys(self.seeds, _EVAL_KEY)
+
+
+def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
+    """The world models and transformers that `run(cfg, ..., cache)` trained, with the
+    statistics it took from the training tasks' data: the agent it evaluated, to evaluate or
+    probe further (experiments/results/*/probe_*.py). Raises ConfigError if `cache` lacks
+    the run's dataset or models."""
+    if cfg.td is not None:
+        raise ConfigError(f"load_trained loads the DT family's models; {cfg.algo} is a TD "
+                          "baseline (metadt_jax.baselines)")
+    env = envs.make(cfg.env)
+    path = dataset_path(cache, cfg, cfg.dataset)
+    if not os.path.exists(path):
+        raise ConfigError(f"{path} does not exist: this cache holds no {cfg.dataset} dataset "
+                          f"of this config (train it with experiments.run and --cache {cache})")
+    dataset = load_dataset(path, env=env, dataset_type=cfg.dataset)
+    data = task_data(cfg, dataset)
+    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+    models = dt_models(cfg, env, data, model_dir(cache, cfg, dataset),
+                       dataset.metadata["generator"]["hash"], seeds)
+    for folder in [models.dt_dir] + ([models.wm_dir] if models.wm_target is not None else []):
+        if not has_checkpoint(folder):
+            raise ConfigError(f"{folder} holds no finished model: this cache has not trained "
+                              f"{cfg.algo} with this config and seeds {seeds} (train it with "
+                              f"experiments.run and --cache {cache})")
+    wm_params = (None if models.wm_target is None else
+                 load_tree(models.wm_dir, models.wm_target, models.wm_hash)[0])
+    dt_params = load_tree(models.dt_dir, models.dt_target, models.dt_hash)[0]
+    return TrainedPolicy(env, models.evaluator,
+                         policy_params(dt_params, wm_params, data, len(seeds)), seeds,
+                         data.train_ids, data.test_ids)
 
 
 def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_ids, test_ids,

@@ -53,6 +53,28 @@ def test_smoke_pipeline_writes_results(smoke_run):
                for f in os.listdir(os.path.join(out, "logs", "tensorboard")))
 
 
+def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
+    """load_trained: the run's own agent, whose evaluation on the run's task list with its
+    keys gives the returns of its results.json; a cache without the models says so."""
+    import jax
+    from metadt_jax import load_trained
+    from metadt_jax.errors import ConfigError
+    _, cache, out, _ = smoke_run
+    cfg = resolve("point_robot", "smoke", num_seeds=2)
+    trained = load_trained(cfg, cache)
+    assert trained.seeds == [0, 1] and trained.test_ids.tolist() == [45, 46, 47, 48, 49]
+    ids = np.concatenate([trained.test_ids, trained.train_ids[:cfg.eval.train_tasks_evaluated]])
+    returns = jax.jit(jax.vmap(trained.evaluator.zero_shot, in_axes=(0, None, 0, None)))(
+        trained.params, trained.tasks(ids), trained.eval_keys, None)     # [S, task, episode]
+    results = json.load(open(os.path.join(out, "results.json")))
+    np.testing.assert_allclose(np.asarray(returns)[:, :5], results["test_episode_returns"],
+                               rtol=1e-5)
+    with pytest.raises(ConfigError, match="holds no finished model: .*seeds \\[0, 1, 2\\]"):
+        load_trained(resolve("point_robot", "smoke", num_seeds=3), cache)
+    with pytest.raises(ConfigError, match="holds no medium dataset"):
+        load_trained(cfg, str(tmp_path / "empty"))
+
+
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
     in a fresh cache: the same numbers to the bit on CPU."""

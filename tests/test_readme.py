@@ -14,6 +14,7 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     exec(compile(blocks[0], "README.md", "exec"), scope)
     assert int(scope["start"]) == 4
     assert len(scope["results"]["test_return_per_seed"]) == 2
+    assert scope["returns"].shape[:2] == (2, 5)           # [seed, test task, episode]
     assert os.path.exists(tmp_path / "runs" / "api-demo" / "results.json")
 
 
