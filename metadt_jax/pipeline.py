@@ -42,6 +42,11 @@ _WM_KEY, _DT_KEY, _EVAL_KEY = 1, 2, 3
 SCORES = {"zero_shot": lambda r: r.mean(-1), "few_shot": few_shot_score}
 
 
+def run_seeds(cfg: RunConfig) -> List[int]:
+    """The seeds a run trains and evaluates side by side: cfg.seed, cfg.seed + 1, ..."""
+    return [cfg.seed + i for i in range(cfg.num_seeds)]
+
+
 def seed_keys(seeds: List[int], stream: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(jax.random.key(s), stream) for s in seeds])
 
@@ -354,7 +359,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
                                  ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
     env = envs.make(cfg.env)
-    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+    seeds = run_seeds(cfg)
     seconds: Dict[str, float] = {}
 
     t0 = time.perf_counter()
@@ -502,8 +507,8 @@ class TrainedPolicy(NamedTuple):
 def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     """The world models and transformers that `run(cfg, ..., cache)` trained, with the
     statistics it took from the training tasks' data: the agent it evaluated, to evaluate or
-    probe further (experiments/results/*/probe_*.py). Raises ConfigError if `cache` lacks
-    the run's dataset or models."""
+    probe further (experiments/results/cheetah_vel_medium_paper/reload_check.py). Raises
+    ConfigError if `cache` lacks the run's dataset or models."""
     if cfg.td is not None:
         raise ConfigError(f"load_trained loads the DT family's models; {cfg.algo} is a TD "
                           "baseline (metadt_jax.baselines)")
@@ -511,10 +516,10 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     path = dataset_path(cache, cfg, cfg.dataset)
     if not os.path.exists(path):
         raise ConfigError(f"{path} does not exist: this cache holds no {cfg.dataset} dataset "
-                          f"of this config (train it with experiments.run and --cache {cache})")
+                          f"of this config (make it with experiments.run and --cache {cache})")
     dataset = load_dataset(path, env=env, dataset_type=cfg.dataset)
     data = task_data(cfg, dataset)
-    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+    seeds = run_seeds(cfg)
     models = dt_models(cfg, env, data, model_dir(cache, cfg, dataset),
                        dataset.metadata["generator"]["hash"], seeds)
     for folder in [models.dt_dir] + ([models.wm_dir] if models.wm_target is not None else []):
@@ -535,7 +540,7 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
                    g_star: float, n_devices: int) -> dict:
     """results.json (and config.json) of a run from its episode returns [S, task, episode]
     (test tasks first), training-loss curve [n_logs, S] and test-return curve [n_evals, 2, S]."""
-    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+    seeds = run_seeds(cfg)
     n_seeds = len(seeds)
     test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
     train_returns = returns[:, len(test_ids):]
