@@ -95,3 +95,28 @@ def test_encoder_is_zero_context_at_episode_start():
     ctx = all_contexts(data["observations"][0, 0], data["actions"][0, 0],
                        data["rewards"][0, 0], data["next_observations"][0, 0], 4)
     assert float(jnp.abs(ctx.obs[0]).sum()) == 0.0 and float(jnp.abs(ctx.rewards[1, :3]).sum()) == 0
+
+
+def test_context_encoder_is_the_gru_loop_without_a_device_loop():
+    """E_psi: the GRU over the h context tokens, oldest first, z from its last state; unrolled,
+    so the program holds no while loop (each loop iteration is a host round trip on a GPU)."""
+    import flax.linen as nn
+    from metadt_jax.models.world_model import ContextEncoder
+    data = _data()
+    ctx = all_contexts(data["observations"][0, 0], data["actions"][0, 0],
+                       data["rewards"][0, 0], data["next_observations"][0, 0], 4)   # [T, h, ..]
+    encoder = ContextEncoder(CFG)
+    params = encoder.init(jax.random.key(0), ctx)
+    p = params["params"]
+    dense = lambda name, x: x @ p[name]["kernel"] + p[name]["bias"]
+    tokens = jnp.concatenate([nn.relu(dense("embed_obs", ctx.obs)),
+                              nn.relu(dense("embed_action", ctx.actions)),
+                              nn.relu(dense("embed_reward", ctx.rewards[..., None])),
+                              nn.relu(dense("embed_next_obs", ctx.next_obs))], -1)
+    cell = nn.GRUCell(CFG.gru_hidden)
+    hidden = jnp.zeros((tokens.shape[0], CFG.gru_hidden))
+    for i in range(tokens.shape[1]):
+        hidden, _ = cell.apply({"params": p["gru"]}, hidden, tokens[:, i])
+    np.testing.assert_allclose(encoder.apply(params, ctx), dense("to_latent", hidden),
+                               rtol=1e-5, atol=1e-6)
+    assert "while" not in jax.jit(encoder.apply).lower(params, ctx).as_text()

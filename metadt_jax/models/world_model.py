@@ -25,7 +25,11 @@ class ContextEncoder(nn.Module):
                  nn.relu(nn.Dense(e, name="embed_reward")(ctx.rewards[..., None])),
                  nn.relu(nn.Dense(e, name="embed_next_obs")(ctx.next_obs))]
         tokens = jnp.concatenate(parts, -1)                          # [..., h, 4e]
-        rnn = nn.RNN(nn.GRUCell(self.cfg.gru_hidden, name="gru"), name="rnn")
+        # Unrolled over the h (a handful of) context steps: a GPU runs a scan as a device
+        # loop whose every iteration is a host round trip, here inside each training step and
+        # each evaluation step. The parameters and outputs are those of the rolled scan.
+        rnn = nn.RNN(nn.GRUCell(self.cfg.gru_hidden, name="gru"), unroll=tokens.shape[-2],
+                     name="rnn")
         hidden = rnn(tokens)                                         # [..., h, gru_hidden]
         return nn.Dense(self.cfg.latent_dim, name="to_latent")(hidden[..., -1, :])
 
