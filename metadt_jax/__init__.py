@@ -17,10 +17,10 @@ from metadt_jax.train.world_model import make_world_model_train
 
 __all__ = [
     "ALGOS", "DatasetPolicies", "MetaDTError", "OfflineDataset", "PolicyParams", "RunConfig",
-    "TrainedPolicy", "USER_ERRORS", "collect_datasets", "data_parallel", "export_minari", "few_shot_score",
-    "import_minari", "load_dataset", "load_dataset_policies", "load_trained", "make_evaluator",
-    "make_meta_dt_train", "make_world_model_train", "prepare_training_data", "resolve",
-    "rollout_datasets", "run", "save_dataset", "save_dataset_policies",
+    "TrainedPolicy", "USER_ERRORS", "collect_datasets", "data_parallel", "export_minari",
+    "few_shot_score", "import_minari", "load_dataset", "load_dataset_policies", "load_trained",
+    "make_evaluator", "make_meta_dt_train", "make_world_model_train", "prepare_training_data",
+    "resolve", "rollout_datasets", "run", "save_dataset", "save_dataset_policies",
     "select_complementary_prompt", "select_prompt_start", "train_dataset_policies",
     "train_transformers", "train_world_models", "window_error_sums",
 ]

@@ -290,9 +290,9 @@ def task_data(cfg: RunConfig, dataset: OfflineDataset) -> TaskData:
                     reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins))
 
 
-def model_dir(cache: str, cfg: RunConfig, dataset: OfflineDataset) -> str:
-    return os.path.join(cache, "models",
-                        f"{cfg.env}-{cfg.dataset}-{dataset.metadata['generator']['hash']}")
+def model_dir(cache: str, cfg: RunConfig, data_hash: str) -> str:
+    """Where a config's models of the dataset with generator hash `data_hash` are saved."""
+    return os.path.join(cache, "models", f"{cfg.env}-{cfg.dataset}-{data_hash}")
 
 
 class DTModels(NamedTuple):
@@ -369,7 +369,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     data = task_data(cfg, dataset)
     train_ids, test_ids, train_data = data.train_ids, data.test_ids, data.train_data
     data_hash = dataset.metadata["generator"]["hash"]
-    folder = model_dir(cache, cfg, dataset)
+    folder = model_dir(cache, cfg, data_hash)
     # Evaluation (Alg. 4 / 5): test tasks and the evaluated training tasks in one batch, one
     # compiled program per mode.
     n_seeds = len(seeds)
@@ -520,8 +520,8 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     dataset = load_dataset(path, env=env, dataset_type=cfg.dataset)
     data = task_data(cfg, dataset)
     seeds = run_seeds(cfg)
-    models = dt_models(cfg, env, data, model_dir(cache, cfg, dataset),
-                       dataset.metadata["generator"]["hash"], seeds)
+    data_hash = dataset.metadata["generator"]["hash"]
+    models = dt_models(cfg, env, data, model_dir(cache, cfg, data_hash), data_hash, seeds)
     for folder in [models.dt_dir] + ([models.wm_dir] if models.wm_target is not None else []):
         if not has_checkpoint(folder):
             raise ConfigError(f"{folder} holds no finished model: this cache has not trained "
