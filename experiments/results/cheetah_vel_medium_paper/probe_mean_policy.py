@@ -11,7 +11,9 @@ from metadt_jax.collect.build_datasets import load_dataset_policies
 from metadt_jax.collect.sac import Actor, make_policy
 from metadt_jax.collect.rollout import rollout_episodes
 C = sys.argv[1]
-cfg = resolve("cheetah_vel", "paper", algo="meta_dt", mode="zero_shot")
+# The run's data: --preset paper, sampled actions (the preset's default is now the mode).
+cfg = resolve("cheetah_vel", "paper", algo="meta_dt", mode="zero_shot",
+              overrides={"data": {"rollout_actions": "stochastic"}})
 env = envs.make("cheetah_vel"); split = env.task_split()
 pol = load_dataset_policies(policies_file(f"{C}/datasets/cheetah_vel-{stage_hash(cfg.sac, cfg.data)}"),
                             stage_hash(cfg.sac, cfg.data), split)
