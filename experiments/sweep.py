@@ -80,9 +80,10 @@ def is_finished(path: str, cfg) -> bool:
     """results.json exists, parses, and was produced by this very config."""
     try:
         with open(os.path.join(path, "results.json")) as f:
-            return json.load(f).get("config") == json.loads(json.dumps(cfg.to_dict()))
-    except (OSError, ValueError):
+            saved = json.load(f).get("config")
+    except (OSError, ValueError, AttributeError):
         return False
+    return isinstance(saved, dict) and cfg.made(saved)
 
 
 def later_modes(later_cells: List[Tuple[Cell, object]], cfg, root: str) -> List[str]:

@@ -42,12 +42,23 @@ class SACConfig:
 
 ROLLOUT_ACTIONS = ("stochastic", "deterministic")
 
+# A field with this metadata key set is left out of `stage_hash` while it holds its default, so
+# that adding it (its default reproducing what the code did before) keeps the hashes, and so the
+# saved outputs, of every existing config.
+HASH_OMITS_DEFAULT = "hash_omits_default"
+
 
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
     episodes_per_task: int = 100
     medium_low: float = 1 / 3      # medium: normalised return in [medium_low, medium_high]
     medium_high: float = 1 / 2
+    # 0: per task, the checkpoint whose normalised return (R - R_random) / (R_expert - R_random)
+    # is nearest the middle of [medium_low, medium_high] (the paper's "one-third to one-half
+    # score of an expert policy", App. B). N > 0: every task's checkpoint at N env steps, the
+    # original code's rule (its get_datasets.py: 60000 on Cheetah-Vel).
+    medium_checkpoint_step: int = dataclasses.field(default=0,
+                                                    metadata={HASH_OMITS_DEFAULT: True})
     mixed_expert_fraction: float = 0.3
     # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
     # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
@@ -153,6 +164,23 @@ class RunConfig:
         """Every stage; the baseline stages only where set (DT-family dicts are unchanged)."""
         return {k: v for k, v in dataclasses.asdict(self).items()
                 if not (k in BASELINE_STAGES and v is None)}
+
+    def made(self, saved: Dict[str, Any]) -> bool:
+        """Whether `saved` (a `to_dict` read back from JSON) is this config, also where it was
+        written before a `HASH_OMITS_DEFAULT` field existed and this config holds its default."""
+        def identity(config: Dict[str, Any]) -> Dict[str, Any]:
+            config = dict(config)
+            for name, stage in vars(self).items():
+                if dataclasses.is_dataclass(stage) and isinstance(config.get(name), dict):
+                    config[name] = {k: v for k, v in config[name].items()
+                                    if not _omitted_at_default(stage, k, v)}
+            return config
+        return identity(saved) == identity(json.loads(json.dumps(self.to_dict())))
+
+
+def _omitted_at_default(stage, field_name: str, value) -> bool:
+    field = {f.name: f for f in dataclasses.fields(stage)}.get(field_name)
+    return bool(field and field.metadata.get(HASH_OMITS_DEFAULT) and value == field.default)
 
 
 BASELINE_STAGES = ("td", "corro", "csro")
@@ -416,6 +444,11 @@ def validate(cfg: RunConfig) -> None:
           s.total_steps)
     check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
           "0 < low <= high < 1", (d.medium_low, d.medium_high))
+    check(d.medium_checkpoint_step == 0 or (d.medium_checkpoint_step % s.save_every == 0 and
+                                            0 < d.medium_checkpoint_step <= s.total_steps),
+          "data.medium_checkpoint_step",
+          f"0 (the paper's normalised-return rule) or a multiple of sac.save_every "
+          f"({s.save_every}) up to sac.total_steps ({s.total_steps})", d.medium_checkpoint_step)
     check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
           d.mixed_expert_fraction)
     check_choice("data.rollout_actions", d.rollout_actions, ROLLOUT_ACTIONS)
@@ -458,6 +491,13 @@ def validate(cfg: RunConfig) -> None:
 
 def stage_hash(*parts: Any) -> str:
     """Short content hash of config pieces: a saved stage output is reused only on equal hash."""
-    blob = json.dumps([dataclasses.asdict(p) if dataclasses.is_dataclass(p) else p
-                       for p in parts], sort_keys=True, default=str)
+    def content(part):
+        if not dataclasses.is_dataclass(part):
+            return part
+        fields = dataclasses.asdict(part)
+        for f in dataclasses.fields(part):
+            if f.metadata.get(HASH_OMITS_DEFAULT) and getattr(part, f.name) == f.default:
+                del fields[f.name]
+        return fields
+    blob = json.dumps([content(p) for p in parts], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]

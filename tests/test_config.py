@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from envs import UnknownNameError
@@ -86,3 +88,13 @@ def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)
     assert stage_hash(a.sac) == stage_hash(resolve("point_robot", "smoke", seed=3).sac)
+
+
+def test_a_field_marked_hash_omits_default_keeps_the_hashes_at_its_default():
+    """data.medium_checkpoint_step came after datasets were saved under hashes without it: at
+    its default 0 the hash is that of the config without the field, so they stay valid."""
+    data = resolve("cheetah_vel", "paper").data
+    without = {k: v for k, v in dataclasses.asdict(data).items() if k != "medium_checkpoint_step"}
+    assert stage_hash(data) == stage_hash(without)
+    fixed = dataclasses.replace(data, medium_checkpoint_step=60000)
+    assert stage_hash(fixed) != stage_hash(data)

@@ -8,7 +8,7 @@ import pytest
 import envs
 from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_policies,
                                                mix_episodes, save_dataset_policies,
-                                               select_medium)
+                                               select_medium, train_dataset_policies)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig, resolve
@@ -22,6 +22,23 @@ def test_select_medium_by_hand():
     ids, normalised = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2)
     np.testing.assert_allclose(normalised[0], [0.0, 0.4, 0.45, 0.7, 1.0])
     assert ids.tolist() == [1, 1]    # 0.4 is nearest 5/12 in range; task 1 falls back to 0.1
+
+
+def test_medium_at_a_fixed_checkpoint_step():
+    """data.medium_checkpoint_step (the original's rule) takes that checkpoint of every task,
+    whatever its normalised score; checkpoint i is the actor after (i + 1) x save_every steps."""
+    scores = np.array([[-10.0, -6.0, -5.5, -3.0, 0.0], [-10.0, -9.0, -2.0, -1.0, 0.0]])
+    ids, _ = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2, fixed_checkpoint=3)
+    assert ids.tolist() == [3, 3]
+    env = envs.make("point_robot")
+    cfg = resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_step": 80}})
+    assert cfg.sac.save_every == 40
+    policies = train_dataset_policies(env, env.task_split(), cfg.sac, cfg.data, progress=False)
+    assert policies.summary["medium_checkpoint"] == [1] * 50
+    assert policies.summary["medium_checkpoint_step"] == [80] * 50
+    with pytest.raises(ConfigError, match="data.medium_checkpoint_step must be 0 .* a multiple "
+                                          "of sac.save_every \\(40\\) up to sac.total_steps"):
+        resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_step": 60}})
 
 
 def test_mixed_holds_the_expert_fraction_in_a_shuffled_order():

@@ -7,7 +7,7 @@ import os
 
 import jax
 
-from experiments.sweep import later_modes, main, plan
+from experiments.sweep import is_finished, later_modes, main, plan
 from metadt_jax.pipeline import compilation_cache_of
 
 # One training (dt), evaluated in both modes: the second cell loads the first's models.
@@ -91,3 +91,20 @@ def test_a_cell_knows_the_later_cells_that_only_evaluate_its_models(tmp_path):
     with open(os.path.join(cell.path(str(tmp_path)), "results.json"), "w") as f:
         json.dump({"config": cfg.to_dict()}, f)
     assert later_modes(cells[1:], cells[0][1], str(tmp_path)) == []
+
+
+def test_a_cell_saved_before_a_new_default_field_is_still_finished(tmp_path):
+    """Results written before data.medium_checkpoint_step existed (their config lacks it) are
+    this config's while it holds the field's default, and not another value's."""
+    args = argparse.Namespace(envs="point_robot", datasets="medium", algos="dt",
+                              modes="zero_shot", study=None, preset="smoke", seed=0, num_seeds=1)
+    ((cell, cfg),) = plan(args, {})
+    path = cell.path(str(tmp_path))
+    os.makedirs(path)
+    old = cfg.to_dict()
+    del old["data"]["medium_checkpoint_step"]
+    with open(os.path.join(path, "results.json"), "w") as f:
+        json.dump({"config": old}, f)
+    assert is_finished(path, cfg)
+    ((_, fixed),) = plan(args, {"data": {"medium_checkpoint_step": 80}})
+    assert not is_finished(path, fixed)

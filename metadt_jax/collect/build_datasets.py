@@ -1,7 +1,8 @@
 """Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint whose normalised
-return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high], Expert = the
-final (converged) policy, Mixed = the first (1 - f) of the medium and the first f of the expert
-episodes of each task. Trajectories sample the stochastic policy (`data.rollout_actions=
+return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high] (or, with
+`data.medium_checkpoint_step`, every task's checkpoint at that step: the original's rule),
+Expert = the final (converged) policy, Mixed = the first (1 - f) of the medium and the first
+f of the expert episodes of each task. Trajectories sample the stochastic policy (`data.rollout_actions=
 "stochastic"`, the original's Point-Robot data) or take its mode ("deterministic", the
 original's MuJoCo and Meta-World data and the presets of those envs).
 
@@ -193,11 +194,15 @@ def checkpoint_and_random_returns(env: Env, tasks, checkpoints, cfg: SACConfig, 
     return scores.reshape(n_tasks, n_ckpt), r_random
 
 
-def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float):
-    """Per task, the checkpoint whose normalised score is closest to the middle of [low, high].
+def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float,
+                  fixed_checkpoint: int = -1):
+    """Per task, the checkpoint whose normalised score is closest to the middle of [low, high],
+    or checkpoint `fixed_checkpoint` of every task when it is >= 0 (the original's rule).
     scores [task, n_ckpt], r_random [task] -> (ids [task], normalised [task, n_ckpt])."""
     r_expert = scores[:, -1:]
     normalised = (scores - r_random[:, None]) / np.maximum(r_expert - r_random[:, None], 1e-8)
+    if fixed_checkpoint >= 0:
+        return np.full(len(scores), fixed_checkpoint), normalised
     distance = np.abs(normalised - (low + high) / 2)
     in_range = (normalised >= low) & (normalised <= high)
     # Prefer in-range checkpoints; fall back to the nearest one (recorded in the metadata).
@@ -273,8 +278,10 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     seconds["scoring"] = time.perf_counter() - t0
     if partial_dir is not None:
         remove(partial_dir)
-    medium_ids, normalised = select_medium(scores, r_random, data_cfg.medium_low,
-                                           data_cfg.medium_high)
+    # Checkpoint i holds the actor after (i + 1) x save_every env steps.
+    medium_ids, normalised = select_medium(
+        scores, r_random, data_cfg.medium_low, data_cfg.medium_high,
+        data_cfg.medium_checkpoint_step // sac_cfg.save_every - 1)
     chosen = normalised[np.arange(n_tasks), medium_ids]
     pick = lambda ids: jax.tree.map(lambda x: np.asarray(x[jnp.arange(n_tasks), ids]),
                                     checkpoints)
