@@ -172,15 +172,16 @@ class RunConfig:
             config = dict(config)
             for name, stage in vars(self).items():
                 if dataclasses.is_dataclass(stage) and isinstance(config.get(name), dict):
-                    config[name] = {k: v for k, v in config[name].items()
-                                    if not _omitted_at_default(stage, k, v)}
+                    config[name] = _without_omitted_defaults(stage, config[name])
             return config
         return identity(saved) == identity(json.loads(json.dumps(self.to_dict())))
 
 
-def _omitted_at_default(stage, field_name: str, value) -> bool:
-    field = {f.name: f for f in dataclasses.fields(stage)}.get(field_name)
-    return bool(field and field.metadata.get(HASH_OMITS_DEFAULT) and value == field.default)
+def _without_omitted_defaults(stage, values: Dict[str, Any]) -> Dict[str, Any]:
+    """A stage's `values` by field name without its HASH_OMITS_DEFAULT fields at their default."""
+    omitted = {f.name: f.default for f in dataclasses.fields(stage)
+               if f.metadata.get(HASH_OMITS_DEFAULT)}
+    return {k: v for k, v in values.items() if not (k in omitted and v == omitted[k])}
 
 
 BASELINE_STAGES = ("td", "corro", "csro")
@@ -491,13 +492,7 @@ def validate(cfg: RunConfig) -> None:
 
 def stage_hash(*parts: Any) -> str:
     """Short content hash of config pieces: a saved stage output is reused only on equal hash."""
-    def content(part):
-        if not dataclasses.is_dataclass(part):
-            return part
-        fields = dataclasses.asdict(part)
-        for f in dataclasses.fields(part):
-            if f.metadata.get(HASH_OMITS_DEFAULT) and getattr(part, f.name) == f.default:
-                del fields[f.name]
-        return fields
-    blob = json.dumps([content(p) for p in parts], sort_keys=True, default=str)
+    blob = json.dumps([_without_omitted_defaults(p, dataclasses.asdict(p))
+                       if dataclasses.is_dataclass(p) else p for p in parts],
+                      sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]

@@ -2,9 +2,9 @@
 return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high] (or, with
 `data.medium_checkpoint_step`, every task's checkpoint at that step: the original's rule),
 Expert = the final (converged) policy, Mixed = the first (1 - f) of the medium and the first
-f of the expert episodes of each task. Trajectories sample the stochastic policy (`data.rollout_actions=
-"stochastic"`, the original's Point-Robot data) or take its mode ("deterministic", the
-original's MuJoCo and Meta-World data and the presets of those envs).
+f of the expert episodes of each task. Trajectories sample the stochastic policy
+(`data.rollout_actions="stochastic"`, the original's Point-Robot data) or take its mode
+("deterministic", the original's MuJoCo and Meta-World data and the presets of those envs).
 
 Two stages: `train_dataset_policies` (SAC, scoring, selection: minutes on a GPU) gives a small
 `DatasetPolicies` (the chosen actors), and `rollout_datasets` rolls the datasets out of it

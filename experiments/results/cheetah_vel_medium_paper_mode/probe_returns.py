@@ -31,7 +31,8 @@ print(f"training tasks: within-task std median {np.median(spread[train_ids]):.2f
       f"{np.median(np.ptp(returns[train_ids], 1)):.2f}")
 for t in test_ids:
     r = returns[t]
-    print(f"test task {t}: mean {r.mean():.1f} std {r.std():.2f} min {r.min():.1f} max {r.max():.1f}")
+    print(f"test task {t}: mean {r.mean():.1f} std {r.std():.2f} min {r.min():.1f} "
+          f"max {r.max():.1f}")
 
 print("(2) zero-shot test return by target G*")
 zero_shot = jax.jit(jax.vmap(trained.evaluator.zero_shot, in_axes=(0, None, 0, None)))
@@ -44,7 +45,8 @@ targets = {"ours: training tasks' best-episode mean": g_star,
 for name, g in targets.items():
     t0 = time.time()
     params = trained.params._replace(target_return=jnp.full(len(trained.seeds), g))
-    r = np.asarray(zero_shot(params, trained.tasks(test_ids), trained.eval_keys, None))  # [S, task, E]
+    # [seed, task, episode]
+    r = np.asarray(zero_shot(params, trained.tasks(test_ids), trained.eval_keys, None))
     per_seed = r.mean((1, 2))
     print(f"G* {g:8.2f} ({name}): {per_seed.mean():.2f} ± "
           f"{per_seed.std(ddof=1) / np.sqrt(len(per_seed)):.2f}; per task "
