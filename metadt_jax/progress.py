@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
 import sys
 import time
 from typing import Optional
+
+from metadt_jax.io import write_text
 
 
 class Progress:
     def __init__(self, stage: str, total: int, unit: str = "steps", enabled: bool = True,
                  stream=None, log_dir: Optional[str] = None, resumed_at: int = 0):
         """`resumed_at`: units already done when this process took the stage over (a resumed
-        run), which the rate and ETA leave out."""
+        run), which the rate and ETA leave out. The stage's CSV keeps only its rows up to
+        `resumed_at`: rows logged after the restored state was saved, or by an earlier run
+        that left no state at all, are logged again by this one."""
         self.stage, self.total, self.unit, self.enabled = stage, total, unit, enabled
         self.resumed_at = resumed_at
         self.stream = stream or sys.stderr
@@ -22,6 +27,7 @@ class Progress:
         self._writer = None
         if log_dir is not None:
             os.makedirs(log_dir, exist_ok=True)
+            _keep_rows_up_to(os.path.join(log_dir, f"{stage}.csv"), resumed_at)
             from tensorboardX import SummaryWriter
             self._writer = SummaryWriter(os.path.join(log_dir, "tensorboard"))
 
@@ -53,3 +59,21 @@ class Progress:
     def note(self, message: str) -> None:
         if self.enabled:
             print(f"[{self.stage}] {message}", file=self.stream, flush=True)
+
+
+def _keep_rows_up_to(path: str, done: int) -> None:
+    """Rewrites the CSV at `path` (atomically) without its rows past `done` units; removes it
+    when no row is left."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        header, *rows = list(csv.reader(f)) or [[]]
+    kept = [row for row in rows if row and int(row[0]) <= done]
+    if len(kept) == len(rows):
+        return
+    if not kept:
+        os.remove(path)
+        return
+    text = io.StringIO()
+    csv.writer(text).writerows([header, *kept])
+    write_text(path, text.getvalue())
