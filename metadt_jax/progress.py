@@ -26,8 +26,9 @@ class Progress:
         self.log_dir = log_dir
         self._writer = None
         if log_dir is not None:
+            self._csv_path = os.path.join(log_dir, f"{stage}.csv")
             os.makedirs(log_dir, exist_ok=True)
-            _keep_rows_up_to(os.path.join(log_dir, f"{stage}.csv"), resumed_at)
+            _keep_rows_up_to(self._csv_path, resumed_at)
             from tensorboardX import SummaryWriter
             self._writer = SummaryWriter(os.path.join(log_dir, "tensorboard"))
 
@@ -44,9 +45,8 @@ class Progress:
               f"{rate:.1f} {self.unit}/s ETA {eta:.0f}s{extra}", file=self.stream, flush=True)
 
     def _log(self, done: int, metrics: dict) -> None:
-        path = os.path.join(self.log_dir, f"{self.stage}.csv")
-        new = not os.path.exists(path)
-        with open(path, "a", newline="") as f:
+        new = not os.path.exists(self._csv_path)
+        with open(self._csv_path, "a", newline="") as f:
             writer = csv.writer(f)
             if new:
                 writer.writerow([self.unit, "seconds", *metrics])

@@ -5,6 +5,7 @@ task's 250 checkpoints, 2k env steps apart, scored by their mode over 10 episode
 for the test tasks and for all tasks, the Medium return under the paper's rule (the chosen
 checkpoint, normalised return nearest 5/12 in [1/3, 1/2]) and under the original code's
 (`data.medium_checkpoint_step=60000`: the 60k-step checkpoint of every task)."""
+import os
 import sys
 
 import numpy as np
@@ -13,19 +14,19 @@ import envs
 from metadt_jax import resolve
 from metadt_jax.collect.build_datasets import load_dataset_policies, select_medium
 from metadt_jax.config import stage_hash
-from metadt_jax.pipeline import dataset_path
+from metadt_jax.pipeline import dataset_path, policies_file
 
 cfg = resolve("cheetah_vel", "paper", num_seeds=5)   # the run's data: hash 91dbc5eff834
 split = envs.make("cheetah_vel").task_split()
-summary = load_dataset_policies(dataset_path(sys.argv[1], cfg, "policies"),
+summary = load_dataset_policies(policies_file(os.path.dirname(dataset_path(sys.argv[1], cfg,
+                                                                         "medium"))),
                                 stage_hash(cfg.sac, cfg.data), split).summary
 scores, r_random = np.array(summary["checkpoint_scores"]), np.array(summary["random_return"])
 test = np.asarray(split.test_ids)
+original_ids, normalised = select_medium(scores, r_random, cfg.data.medium_low,
+                                         cfg.data.medium_high, 60000 // cfg.sac.save_every - 1)
 rules = {"paper (normalised return in [1/3, 1/2])": np.array(summary["medium_checkpoint"]),
-         "original (the 60k-step checkpoint)": select_medium(
-             scores, r_random, cfg.data.medium_low, cfg.data.medium_high,
-             60000 // cfg.sac.save_every - 1)[0]}
-_, normalised = select_medium(scores, r_random, cfg.data.medium_low, cfg.data.medium_high)
+         "original (the 60k-step checkpoint)": original_ids}
 rows = np.arange(len(scores))
 for name, ids in rules.items():
     r, n = scores[rows, ids], normalised[rows, ids]
