@@ -13,8 +13,9 @@
   the rollout program, which the dataset rollouts reuse), the dataset rollouts and the three
   writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
-  128, K = 20, k = 5, state 20, action 6), all seeds in one program, beside a PyTorch eager
-  model of the same shapes timed in the same process (skipped, with a note, without torch).
+  128, K = 20, k = 5, state 20, action 6), all seeds in one program as the pipeline builds it
+  (`side_by_side`) and, with several seeds, vmapped over seeds, beside a PyTorch eager model of
+  the same shapes timed in the same process (skipped, with a note, without torch).
 - eval: seconds for 5 test tasks x 5 episodes x `--seeds` seeds after compile, and the
   compile time, for zero-shot and few-shot.
 - --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds, both modes as a
@@ -38,6 +39,7 @@ import numpy as np
 from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
                                    positive_int, positive_int_list)
 from metadt_jax.pipeline import use_concurrent_gpu_schedule
+from metadt_jax.seeds import side_by_side
 
 OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
 
@@ -84,28 +86,31 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
     data = _synthetic_dt_data(cfg)
     keys = jax.random.split(jax.random.key(0), n_seeds)
     rows = []
+    # The pipeline's seed program, and with several seeds the vmapped one beside it.
+    seed_programs = {"side_by_side": lambda run: side_by_side(run, data_per_seed=False)}
+    if n_seeds > 1:
+        seed_programs["vmap"] = lambda run: jax.vmap(run, in_axes=(0, None, None))
+
+    def timed_rows(model, impl, batch, init, run, data):
+        for program, of in seed_programs.items():
+            state = jax.jit(jax.vmap(init, in_axes=(0, None)))(keys, data)
+            step = jax.jit(of(run), static_argnums=2, donate_argnums=0)
+            (state, _), compile_s = _timed(step, state, data, steps)
+            (state, _), seconds = _timed(step, state, data, steps)
+            rows.append({"bench": "train", "model": model, "impl": impl,
+                         "seed_program": program, "seeds": n_seeds, "batch": batch,
+                         "steps_per_s": steps / seconds,
+                         "seed_steps_per_s": n_seeds * steps / seconds,
+                         "first_call_s": compile_s})
+
     for dtype in dtypes:
         m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
         _, init, run = make_meta_dt_train(m, OBS, ACT, LATENT, T)
-        state = jax.jit(jax.vmap(init))(keys)
-        run = jax.jit(jax.vmap(run, in_axes=(0, None, None)), static_argnums=2,
-                      donate_argnums=0)
-        (state, _), compile_s = _timed(run, state, data, steps)
-        (state, _), seconds = _timed(run, state, data, steps)
-        rows.append({"bench": "train", "model": "meta_dt", "impl": f"jax {dtype}",
-                     "seeds": n_seeds, "batch": m.batch_size, "steps_per_s": steps / seconds,
-                     "seed_steps_per_s": n_seeds * steps / seconds, "first_call_s": compile_s})
+        timed_rows("meta_dt", f"jax {dtype}", m.batch_size, lambda k, _: init(k), run, data)
     wm = make_world_model_train(cfg.world_model, OBS)
     wm_data = {"observations": data.obs, "actions": data.actions, "rewards": data.rtg,
                "next_observations": data.obs}
-    wm_state = jax.jit(jax.vmap(wm.init, in_axes=(0, None)))(keys, wm_data)
-    wm_run = jax.jit(jax.vmap(wm.run, in_axes=(0, None, None)), static_argnums=2,
-                     donate_argnums=0)
-    (wm_state, _), compile_s = _timed(wm_run, wm_state, wm_data, steps)
-    (wm_state, _), seconds = _timed(wm_run, wm_state, wm_data, steps)
-    rows.append({"bench": "train", "model": "world_model", "impl": "jax", "seeds": n_seeds,
-                 "batch": cfg.world_model.batch_size, "steps_per_s": steps / seconds,
-                 "seed_steps_per_s": n_seeds * steps / seconds, "first_call_s": compile_s})
+    timed_rows("world_model", "jax", cfg.world_model.batch_size, wm.init, wm.run, wm_data)
     rows.append(bench_torch_reference(cfg.meta_dt, steps))
     return rows
 
@@ -350,7 +355,8 @@ def summary_line(r: dict) -> str:
     """One row of the summary table."""
     if r["bench"] == "train":
         figure = r.get("skipped") or f"{r['steps_per_s']:,.0f} steps/s ({r['seeds']} seeds)"
-        return f"| train | {r['model']} {r['impl']} | {figure} | {r['device']} |"
+        program = f" {r['seed_program']}" if "seed_program" in r else ""
+        return f"| train | {r['model']} {r['impl']}{program} | {figure} | {r['device']} |"
     if r["bench"] == "eval":
         return (f"| eval | {r['mode']} {r['episodes']} episodes | {r['seconds']:.2f} s after "
                 f"compile ({r['compile_and_first_s']:.1f} s first call) | {r['device']} |")

@@ -1,0 +1,44 @@
+"""Several seeds' training in one compiled program, each seed its own subgraph.
+
+`jax.vmap` over seeds turns every matmul of a trainer step into a batched matmul over the seed
+axis and adds the transposes that lay the seed axis out for it. `side_by_side` instead steps
+every seed once per iteration of one `lax.scan`, as S independent copies of the one-seed step
+in the same loop body: each copy is the one-seed program, and independent copies can run at
+the same time (XLA's concurrent GPU schedule; a CPU's thread pool). The state keeps its leading
+seed axis outside the program, so checkpoints and resumes are those of the vmapped program, and
+every seed's numbers are those of that seed trained alone, up to float error.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def take_seed(tree, s: int):
+    return jax.tree.map(lambda x: x[s], tree)
+
+
+def stack_seeds(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def side_by_side(run: Callable, data_per_seed: bool) -> Callable:
+    """run(state, data, n) -> (state, mean loss) of one seed (n steps in a lax.scan) ->
+    run_all(state [S, ...], data ([S, ...] if data_per_seed), n) -> (state [S, ...],
+    mean loss [S])."""
+    def run_all(state, data, n: int):
+        n_seeds = jax.tree.leaves(state)[0].shape[0]
+        states = tuple(take_seed(state, s) for s in range(n_seeds))
+        datas = (tuple(take_seed(data, s) for s in range(n_seeds)) if data_per_seed
+                 else (data,) * n_seeds)
+
+        def every_seed_one_step(states, _):
+            stepped = [run(st, d, 1) for st, d in zip(states, datas)]
+            return tuple(st for st, _ in stepped), jnp.stack([loss for _, loss in stepped])
+
+        states, losses = jax.lax.scan(every_seed_one_step, states, None, n)   # losses [n, S]
+        return stack_seeds(states), losses.mean(0)
+
+    return run_all
