@@ -14,8 +14,9 @@
   writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
   128, K = 20, k = 5, state 20, action 6), all seeds in one program as the pipeline builds it
-  (`side_by_side`) and, with several seeds, vmapped over seeds, beside a PyTorch eager model of
-  the same shapes timed in the same process (skipped, with a note, without torch).
+  on this backend (`metadt_jax.seeds.seed_program`: side by side on CPU, vmapped elsewhere) and,
+  with several seeds, the other program too, beside a PyTorch eager model of the same shapes
+  timed in the same process (skipped, with a note, without torch).
 - eval: seconds for 5 test tasks x 5 episodes x `--seeds` seeds after compile, and the
   compile time, for zero-shot and few-shot.
 - --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds, both modes as a
@@ -39,7 +40,7 @@ import numpy as np
 from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
                                    positive_int, positive_int_list)
 from metadt_jax.pipeline import use_concurrent_gpu_schedule
-from metadt_jax.seeds import side_by_side
+from metadt_jax.seeds import SEED_PROGRAMS, seed_program_name
 
 OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
 
@@ -86,19 +87,21 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
     data = _synthetic_dt_data(cfg)
     keys = jax.random.split(jax.random.key(0), n_seeds)
     rows = []
-    # The pipeline's seed program, and with several seeds the vmapped one beside it.
-    seed_programs = {"side_by_side": lambda run: side_by_side(run, data_per_seed=False)}
-    if n_seeds > 1:
-        seed_programs["vmap"] = lambda run: jax.vmap(run, in_axes=(0, None, None))
+    # The pipeline's seed program on this backend, and with several seeds the other one.
+    pipeline_program = seed_program_name()
+    programs = [pipeline_program] + ([p for p in SEED_PROGRAMS if p != pipeline_program]
+                                     if n_seeds > 1 else [])
 
     def timed_rows(model, impl, batch, init, run, data):
-        for program, of in seed_programs.items():
+        for program in programs:
             state = jax.jit(jax.vmap(init, in_axes=(0, None)))(keys, data)
-            step = jax.jit(of(run), static_argnums=2, donate_argnums=0)
+            step = jax.jit(SEED_PROGRAMS[program](run, data_per_seed=False), static_argnums=2,
+                           donate_argnums=0)
             (state, _), compile_s = _timed(step, state, data, steps)
             (state, _), seconds = _timed(step, state, data, steps)
             rows.append({"bench": "train", "model": model, "impl": impl,
-                         "seed_program": program, "seeds": n_seeds, "batch": batch,
+                         "seed_program": program, "pipeline": program == pipeline_program,
+                         "seeds": n_seeds, "batch": batch,
                          "steps_per_s": steps / seconds,
                          "seed_steps_per_s": n_seeds * steps / seconds,
                          "first_call_s": compile_s})

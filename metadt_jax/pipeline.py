@@ -33,7 +33,7 @@ from metadt_jax.evaluate import (Evaluator, PolicyParams, few_shot_score, make_e
 from metadt_jax.io import write_json
 from metadt_jax.parallel import SINGLE_DEVICE, DataParallel, data_parallel
 from metadt_jax.resumable import LoopOptions, run_resumable
-from metadt_jax.seeds import side_by_side
+from metadt_jax.seeds import seed_program
 from metadt_jax.train.meta_dt import make_meta_dt_train, prepare_training_data
 from metadt_jax.train.world_model import make_world_model_train
 
@@ -181,7 +181,7 @@ def train_world_models(cfg: RunConfig, env, train_data: Dict[str, jax.Array],
     train_data = dp.replicate(train_data)
     state = dp.replicate(jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(
         seed_keys(seeds, _WM_KEY), train_data))
-    run = jax.jit(side_by_side(trainer.run, data_per_seed=False), static_argnums=2,
+    run = jax.jit(seed_program(trainer.run, data_per_seed=False), static_argnums=2,
                   donate_argnums=0)
     valid = jax.jit(jax.vmap(trainer.valid_loss, in_axes=(0, None, None)))
     indices = trainer.valid_indices(train_data)
@@ -220,7 +220,7 @@ def transformer_program(cfg: RunConfig, env, data_per_seed: bool = True,
     def init_transformers(keys):
         return jax.vmap(init)(keys)
 
-    every_seed = side_by_side(run, data_per_seed)
+    every_seed = seed_program(run, data_per_seed)
 
     def train_transformers_steps(state, data, n: int):
         return every_seed(state, data, n)

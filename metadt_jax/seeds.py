@@ -1,4 +1,4 @@
-"""Several seeds' training in one compiled program, each seed its own subgraph.
+"""Several seeds' training in one compiled program: vmapped, or each seed its own subgraph.
 
 `jax.vmap` over seeds turns every matmul of a trainer step into a batched matmul over the seed
 axis and adds the transposes that lay the seed axis out for it. `side_by_side` instead steps
@@ -7,6 +7,10 @@ in the same loop body: each copy is the one-seed program, and independent copies
 the same time (XLA's concurrent GPU schedule; a CPU's thread pool). The state keeps its leading
 seed axis outside the program, so checkpoints and resumes are those of the vmapped program, and
 every seed's numbers are those of that seed trained alone, up to float error.
+
+`seed_program` picks one per backend: side by side on CPU, where it measured faster; vmapped
+on accelerators, the program every GPU figure of the README was taken with (side by side is
+not timed on a GPU yet; `experiments.bench --what train --seeds S` times both).
 """
 from __future__ import annotations
 
@@ -42,3 +46,22 @@ def side_by_side(run: Callable, data_per_seed: bool) -> Callable:
         return stack_seeds(states), losses.mean(0)
 
     return run_all
+
+
+def vmapped(run: Callable, data_per_seed: bool) -> Callable:
+    """The same contract as `side_by_side`, through `jax.vmap` over the seed axis."""
+    return jax.vmap(run, in_axes=(0, 0 if data_per_seed else None, None))
+
+
+SEED_PROGRAMS = {"side_by_side": side_by_side, "vmap": vmapped}
+
+
+def seed_program_name(backend: str | None = None) -> str:
+    """The program the pipeline runs seeds with on `backend` (default: JAX's default one).
+    On the 2-core CPU, 5 Point-Robot seeds' Meta-DT stage took 92.5 / 93.8 s side by side
+    against 107.9 / 110.6 s vmapped."""
+    return "side_by_side" if (backend or jax.default_backend()) == "cpu" else "vmap"
+
+
+def seed_program(run: Callable, data_per_seed: bool, backend: str | None = None) -> Callable:
+    return SEED_PROGRAMS[seed_program_name(backend)](run, data_per_seed)
