@@ -22,7 +22,9 @@ import numpy as np
 import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import (load_dataset_policies, rollout_datasets,
-                                               save_dataset_policies, train_dataset_policies)
+                                               save_dataset_policies,
+                                               tasks_expert_not_above_random,
+                                               train_dataset_policies)
 from metadt_jax.compile_ahead import compile_ahead
 from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
@@ -143,6 +145,13 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
             source = _sac_parts(policies.summary) if trained else f"policies from {policies_path}"
             print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+            unlearned = tasks_expert_not_above_random(policies.summary)
+            if unlearned:
+                n_tasks = len(policies.summary["expert_return"])
+                print(f"[datasets] warning: SAC's last checkpoint scored no better than the "
+                      f"random policy on {len(unlearned)} of {n_tasks} tasks (ids {unlearned}): "
+                      "their Medium and Expert data are not those of a learned policy; train "
+                      "SAC longer (sac.total_steps)", file=sys.stderr, flush=True)
     return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
 
 

@@ -8,7 +8,8 @@ import pytest
 import envs
 from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_policies,
                                                mix_episodes, save_dataset_policies,
-                                               select_medium, train_dataset_policies)
+                                               select_medium, tasks_expert_not_above_random,
+                                               train_dataset_policies)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig, resolve
@@ -22,6 +23,11 @@ def test_select_medium_by_hand():
     ids, normalised = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2)
     np.testing.assert_allclose(normalised[0], [0.0, 0.4, 0.45, 0.7, 1.0])
     assert ids.tolist() == [1, 1]    # 0.4 is nearest 5/12 in range; task 1 falls back to 0.1
+
+
+def test_tasks_whose_expert_is_no_better_than_random():
+    summary = {"expert_return": [5.0, -3.0, 2.0, 7.5], "random_return": [1.0, -3.0, 4.0, 7.0]}
+    assert tasks_expert_not_above_random(summary) == [1, 2]
 
 
 def test_medium_at_a_fixed_checkpoint_step():

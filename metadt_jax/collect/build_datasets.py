@@ -209,6 +209,14 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
     return np.argmin(np.where(in_range, distance, distance + 1e6), 1), normalised
 
 
+def tasks_expert_not_above_random(summary: dict) -> list:
+    """Ids of the tasks whose Expert (SAC's last checkpoint) scored no better than the
+    uniform-random policy: SAC did not learn them, their normalised scores divide by a
+    clamped ~0, and their Medium pick is arbitrary. summary: DatasetPolicies.summary."""
+    expert, r_random = np.asarray(summary["expert_return"]), np.asarray(summary["random_return"])
+    return np.flatnonzero(expert <= r_random).tolist()
+
+
 def mix_episodes(medium, expert, expert_fraction: float, seed: int):
     """The Mixed dataset: per task, round(fraction x n) expert episodes and the rest medium,
     in a fixed random order per task (fields [task, episode, ...]). Shuffled so that every
