@@ -8,9 +8,8 @@ the same time (XLA's concurrent GPU schedule; a CPU's thread pool). The state ke
 seed axis outside the program, so checkpoints and resumes are those of the vmapped program, and
 every seed's numbers are those of that seed trained alone, up to float error.
 
-`seed_program` picks one per backend: side by side on CPU, where it measured faster; vmapped
-on accelerators, the program every GPU figure of the README was taken with (side by side is
-not timed on a GPU yet; `experiments.bench --what train --seeds S` times both).
+`seed_program` picks one per backend, the faster where measured: side by side on CPU, vmapped
+on accelerators (`experiments.bench --what train --seeds S` times both).
 """
 from __future__ import annotations
 
@@ -59,7 +58,9 @@ SEED_PROGRAMS = {"side_by_side": side_by_side, "vmap": vmapped}
 def seed_program_name(backend: str | None = None) -> str:
     """The program the pipeline runs seeds with on `backend` (default: JAX's default one).
     On the 2-core CPU, 5 Point-Robot seeds' Meta-DT stage took 92.5 / 93.8 s side by side
-    against 107.9 / 110.6 s vmapped."""
+    against 107.9 / 110.6 s vmapped; on one H100, 5 seeds at the paper's Cheetah-Vel shapes
+    trained Meta-DT at 255.0 steps/s side by side against 310.7 vmapped, and the world model
+    at 1,842 against 5,127."""
     return "side_by_side" if (backend or jax.default_backend()) == "cpu" else "vmap"
 
 
