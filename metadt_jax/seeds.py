@@ -4,9 +4,10 @@
 axis and adds the transposes that lay the seed axis out for it. `side_by_side` instead steps
 every seed once per iteration of one `lax.scan`, as S independent copies of the one-seed step
 in the same loop body: each copy is the one-seed program, and independent copies can run at
-the same time (XLA's concurrent GPU schedule; a CPU's thread pool). The state keeps its leading
-seed axis outside the program, so checkpoints and resumes are those of the vmapped program, and
-every seed's numbers are those of that seed trained alone, up to float error.
+the same time (a CPU's thread pool; on an H100 the concurrent GPU schedule overlapped them too
+little to beat vmap's batched matmuls). The state keeps its leading seed axis outside the
+program, so checkpoints and resumes are those of the vmapped program, and every seed's numbers
+are those of that seed trained alone, up to float error.
 
 `seed_program` picks one per backend, the faster where measured: side by side on CPU, vmapped
 on accelerators (`experiments.bench --what train --seeds S` times both).

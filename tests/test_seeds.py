@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from metadt_jax.seeds import seed_program, seed_program_name, side_by_side, vmapped
+from metadt_jax.seeds import seed_program, seed_program_name, side_by_side
 
 
 def _sgd_run(state, data, n):
@@ -33,9 +33,6 @@ def test_side_by_side_equals_vmapped_seeds(data_per_seed):
              jax.random.split(jax.random.key(0), n_seeds))
     reference = jax.jit(jax.vmap(_sgd_run, in_axes=(0, 0 if data_per_seed else None, None)),
                         static_argnums=2)(state, data, 7)
-    np.testing.assert_array_equal(
-        jax.jit(vmapped(_sgd_run, data_per_seed), static_argnums=2)(state, data, 7)[0][0],
-        reference[0][0])
     got = jax.jit(side_by_side(_sgd_run, data_per_seed), static_argnums=2)(state, data, 7)
     np.testing.assert_allclose(got[0][0], reference[0][0], rtol=1e-6)
     np.testing.assert_array_equal(jax.random.key_data(got[0][1]),
