@@ -145,14 +145,22 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
             source = _sac_parts(policies.summary) if trained else f"policies from {policies_path}"
             print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
-            unlearned = tasks_expert_not_above_random(policies.summary)
-            if unlearned:
-                n_tasks = len(policies.summary["expert_return"])
-                print(f"[datasets] warning: SAC's last checkpoint scored no better than the "
-                      f"random policy on {len(unlearned)} of {n_tasks} tasks (ids {unlearned}): "
-                      "their Medium and Expert data are not those of a learned policy; train "
-                      "SAC longer (sac.total_steps)", file=sys.stderr, flush=True)
-    return load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
+    dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
+    unlearned = sac_unlearned_tasks(dataset)
+    if unlearned:
+        # A warning about the data themselves, so also under --quiet and for cached datasets.
+        print(f"[datasets] warning: SAC's last checkpoint scored no better than the random "
+              f"policy on {len(unlearned)} of {len(dataset.rewards)} tasks (ids {unlearned}): their "
+              "Medium and Expert data are not those of a learned policy; train SAC longer "
+              "(sac.total_steps)", file=sys.stderr, flush=True)
+    return dataset
+
+
+def sac_unlearned_tasks(dataset: OfflineDataset) -> List[int]:
+    """Task ids whose SAC Expert scored no better than the random policy, from the data
+    stage's record in the dataset's metadata (none for data made elsewhere, which lack it)."""
+    summary = dataset.metadata.get("sac")
+    return tasks_expert_not_above_random(summary) if summary else []
 
 
 def _sac_parts(summary: dict) -> str:
@@ -573,6 +581,7 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
         "test_task_ids": [int(i) for i in test_ids],
         "train_task_ids_evaluated": [int(i) for i in train_eval_ids],
         "target_return": g_star,
+        "sac_unlearned_task_ids": sac_unlearned_tasks(dataset),
         "dataset_return_mean": {
             "train_tasks": float(dataset.episode_returns()[train_ids].mean()),
             "test_tasks": float(dataset.episode_returns()[test_ids].mean())},

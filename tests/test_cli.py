@@ -9,6 +9,7 @@ import pytest
 
 from experiments.run import main
 from metadt_jax.config import resolve
+from metadt_jax.data.dataset import load_dataset
 from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, dataset_path,
                                  use_concurrent_gpu_schedule)
 
@@ -125,6 +126,26 @@ def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
     assert "[sac]" not in err and "[world_model]" not in err and "[meta_dt]" not in err
     results = json.load(open(os.path.join(out, "results.json")))
     assert results["mode"] == "few_shot" and len(results["test_episode_returns"][0][0]) == 2
+
+
+def test_unlearned_tasks_are_named_under_quiet_and_in_results(tmp_path, smoke_run, capsys):
+    """Smoke SAC leaves some tasks no better than random: a run on the cached data says so in
+    one warning line even with --quiet, and results.json lists the same ids as the data
+    stage's record."""
+    _, cache, _, _ = smoke_run
+    out = tmp_path / "quiet"
+    assert main(["--env", "point_robot", "--preset", "smoke", "--quiet", "--out", str(out),
+                 "--cache", cache, "--num-seeds", "2"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    summary = load_dataset(dataset_path(cache, resolve("point_robot", "smoke"), "medium")
+                           ).metadata["sac"]
+    ids = [i for i, (e, r) in enumerate(zip(summary["expert_return"], summary["random_return"]))
+           if e <= r]
+    assert ids and err == [f"[datasets] warning: SAC's last checkpoint scored no better than "
+                           f"the random policy on {len(ids)} of 50 tasks (ids {ids}): their "
+                           "Medium and Expert data are not those of a learned policy; train "
+                           "SAC longer (sac.total_steps)"]
+    assert json.load(open(out / "results.json"))["sac_unlearned_task_ids"] == ids
 
 
 def _one_error_line(capsys, argv, match):
