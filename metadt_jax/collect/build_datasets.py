@@ -16,7 +16,7 @@ import io
 import json
 import time
 import zipfile
-from typing import Any, Dict, NamedTuple
+from typing import Any, Dict, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -195,13 +195,13 @@ def checkpoint_and_random_returns(env: Env, tasks, checkpoints, cfg: SACConfig, 
 
 
 def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float,
-                  fixed_checkpoint: int = -1):
+                  fixed_checkpoint: Optional[int] = None):
     """Per task, the checkpoint whose normalised score is closest to the middle of [low, high],
-    or checkpoint `fixed_checkpoint` of every task when it is >= 0 (the original's rule).
+    or checkpoint `fixed_checkpoint` of every task when one is given (the original's rule).
     scores [task, n_ckpt], r_random [task] -> (ids [task], normalised [task, n_ckpt])."""
     r_expert = scores[:, -1:]
     normalised = (scores - r_random[:, None]) / np.maximum(r_expert - r_random[:, None], 1e-8)
-    if fixed_checkpoint >= 0:
+    if fixed_checkpoint is not None:
         return np.full(len(scores), fixed_checkpoint), normalised
     distance = np.abs(normalised - (low + high) / 2)
     in_range = (normalised >= low) & (normalised <= high)
@@ -289,7 +289,8 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     # Checkpoint i holds the actor after (i + 1) x save_every env steps.
     medium_ids, normalised = select_medium(
         scores, r_random, data_cfg.medium_low, data_cfg.medium_high,
-        data_cfg.medium_checkpoint_step // sac_cfg.save_every - 1)
+        data_cfg.medium_checkpoint_step // sac_cfg.save_every - 1
+        if data_cfg.medium_checkpoint_step else None)
     chosen = normalised[np.arange(n_tasks), medium_ids]
     pick = lambda ids: jax.tree.map(lambda x: np.asarray(x[jnp.arange(n_tasks), ids]),
                                     checkpoints)
