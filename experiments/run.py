@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", default="1",
                    help="split world-model and Meta-DT batches over this many devices "
                         "(data parallel; 0 = all; default 1)")
+    p.add_argument("--datasets-only", action="store_true",
+                   help="make (or reuse) the medium, expert and mixed datasets, write their "
+                        "mean returns per type and task and SAC's record to OUT/datasets.json, "
+                        "and stop before the world model")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -118,11 +122,16 @@ def main(argv=None) -> int:
         if args.dry_run:
             print(json.dumps(cfg.to_dict(), indent=2))
             return 0
-        out = args.out or os.path.join(
-            "runs", f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed{cfg.seed}")
-        from metadt_jax.pipeline import run, use_compilation_cache, use_concurrent_gpu_schedule
+        out = args.out or os.path.join("runs", f"{cfg.env}-datasets" if args.datasets_only else
+                                       f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed"
+                                       f"{cfg.seed}")
+        from metadt_jax.pipeline import (check_output_dir, dataset_report, run,
+                                         use_compilation_cache, use_concurrent_gpu_schedule)
         use_compilation_cache(args.cache)
         use_concurrent_gpu_schedule()
+        if args.datasets_only:
+            return _datasets_only(cfg, out, args.cache, not args.quiet, checkpoint_every,
+                                  check_output_dir, dataset_report)
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
                       checkpoint_every_s=checkpoint_every, devices=devices)
     except (Exception, KeyboardInterrupt) as err:
@@ -133,6 +142,22 @@ def main(argv=None) -> int:
           f"; results in {os.path.join(out, 'results.json')}")
     print("stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in
                                         results["stage_seconds"].items()))
+    return 0
+
+
+def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: float,
+                   check_output_dir, dataset_report) -> int:
+    import envs
+    from metadt_jax.io import write_json
+    check_output_dir(out)
+    report = dataset_report(cfg, envs.make(cfg.env), cache, progress, checkpoint_every,
+                            os.path.join(out, "logs"))
+    write_json(os.path.join(out, "datasets.json"), report)
+    means = ", ".join(f"{kind} {d['return_mean']:.2f}" for kind, d in report["datasets"].items())
+    print(f"{cfg.env} datasets ({report['seconds']:.1f} s): mean episode return {means}; "
+          f"SAC did not learn {len(report['sac_unlearned_task_ids'])} of "
+          f"{len(report['datasets']['medium']['return_per_task'])} tasks; "
+          f"report in {os.path.join(out, 'datasets.json')}")
     return 0
 
 

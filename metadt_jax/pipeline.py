@@ -163,6 +163,39 @@ def sac_unlearned_tasks(dataset: OfflineDataset) -> List[int]:
     return tasks_expert_not_above_random(summary) if summary else []
 
 
+def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
+                   checkpoint_every_s: float = 30.0, log_dir: str | None = None) -> dict:
+    """The data stage on its own (`experiments.run --datasets-only`): makes the medium, expert
+    and mixed datasets unless cached (`ensure_datasets`) and returns what they hold: the mean
+    episode return of each type per task and over the training and test tasks, beside the
+    data stage's record of R_random, the Expert's score and the Medium pick per task."""
+    t0 = time.perf_counter()
+    ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)
+    seconds = time.perf_counter() - t0
+    per_type = {}
+    for kind in ("medium", "expert", "mixed"):
+        dataset = load_dataset(dataset_path(cache, cfg, kind), env=env, dataset_type=kind)
+        per_task = dataset.episode_returns().mean(1)                  # [task]
+        per_type[kind] = {"return_mean": float(per_task.mean()),
+                          "return_train_tasks": float(per_task[dataset.train_ids].mean()),
+                          "return_test_tasks": float(per_task[dataset.test_ids].mean()),
+                          "return_per_task": per_task.tolist(),
+                          "path": dataset_path(cache, cfg, kind)}
+    sac = dataset.metadata.get("sac", {})
+    return {"env": cfg.env, "preset": cfg.preset, "data_hash": stage_hash(cfg.sac, cfg.data),
+            "datasets": per_type, "seconds": seconds,
+            # The time of the SAC run that made these data (kept by a reused cache); `seconds`
+            # is this call's, the whole stage when nothing was cached.
+            "sac_seconds": dataset.metadata["generator"].get("sac_seconds"),
+            "after_sac_seconds": sac.get("after_sac_seconds"),
+            "random_return_per_task": sac.get("random_return"),
+            "expert_score_per_task": sac.get("expert_return"),
+            "medium_checkpoint_step": sac.get("medium_checkpoint_step"),
+            "medium_normalised_return": sac.get("medium_normalised_return"),
+            "sac_unlearned_task_ids": sac_unlearned_tasks(dataset),
+            "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"}
+
+
 def _sac_parts(summary: dict) -> str:
     """SAC's part of the data stage's time (train_dataset_policies' record)."""
     return ", ".join([f"SAC {summary['sac_seconds']:.1f} s"] +

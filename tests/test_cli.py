@@ -148,6 +148,33 @@ def test_unlearned_tasks_are_named_under_quiet_and_in_results(tmp_path, smoke_ru
     assert json.load(open(out / "results.json"))["sac_unlearned_task_ids"] == ids
 
 
+def test_datasets_only_reports_the_cached_data_and_stops(tmp_path, smoke_run, capsys):
+    """--datasets-only writes datasets.json (mean episode return per type and task, split into
+    training and test tasks, and SAC's record) from the cached data and trains nothing."""
+    _, cache, _, _ = smoke_run
+    out = tmp_path / "data_only"
+    assert main(["--env", "point_robot", "--preset", "smoke", "--quiet", "--datasets-only",
+                 "--out", str(out), "--cache", cache]) == 0
+    printed = capsys.readouterr().out
+    report = json.load(open(out / "datasets.json"))
+    assert sorted(os.listdir(out)) == ["datasets.json"]            # no model, no results.json
+    cfg = resolve("point_robot", "smoke")
+    for kind in ("medium", "expert", "mixed"):
+        data = load_dataset(dataset_path(cache, cfg, kind))
+        per_task = data.rewards.sum(-1).mean(1)
+        got = report["datasets"][kind]
+        np.testing.assert_allclose(got["return_per_task"], per_task, rtol=1e-6)
+        np.testing.assert_allclose(got["return_test_tasks"], per_task[45:].mean(), rtol=1e-6)
+        np.testing.assert_allclose(got["return_train_tasks"], per_task[:45].mean(), rtol=1e-6)
+        assert f"{kind} {got['return_mean']:.2f}" in printed
+    sac = data.metadata["sac"]
+    assert report["expert_score_per_task"] == sac["expert_return"]
+    assert report["random_return_per_task"] == sac["random_return"]
+    assert report["sac_seconds"] == data.metadata["generator"]["sac_seconds"]
+    assert report["sac_unlearned_task_ids"] == [
+        i for i, (e, r) in enumerate(zip(sac["expert_return"], sac["random_return"])) if e <= r]
+
+
 def _one_error_line(capsys, argv, match):
     code = None
     try:
