@@ -125,13 +125,11 @@ def main(argv=None) -> int:
         out = args.out or os.path.join("runs", f"{cfg.env}-datasets" if args.datasets_only else
                                        f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed"
                                        f"{cfg.seed}")
-        from metadt_jax.pipeline import (check_output_dir, dataset_report, run,
-                                         use_compilation_cache, use_concurrent_gpu_schedule)
+        from metadt_jax.pipeline import run, use_compilation_cache, use_concurrent_gpu_schedule
         use_compilation_cache(args.cache)
         use_concurrent_gpu_schedule()
         if args.datasets_only:
-            return _datasets_only(cfg, out, args.cache, not args.quiet, checkpoint_every,
-                                  check_output_dir, dataset_report)
+            return _datasets_only(cfg, out, args.cache, not args.quiet, checkpoint_every)
         results = run(cfg, out, cache=args.cache, progress=not args.quiet,
                       checkpoint_every_s=checkpoint_every, devices=devices)
     except (Exception, KeyboardInterrupt) as err:
@@ -145,10 +143,10 @@ def main(argv=None) -> int:
     return 0
 
 
-def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: float,
-                   check_output_dir, dataset_report) -> int:
+def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: float) -> int:
     import envs
     from metadt_jax.io import write_json
+    from metadt_jax.pipeline import check_output_dir, dataset_report
     check_output_dir(out)
     report = dataset_report(cfg, envs.make(cfg.env), cache, progress, checkpoint_every,
                             os.path.join(out, "logs"))

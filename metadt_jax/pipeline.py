@@ -150,9 +150,9 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
     if unlearned:
         # A warning about the data themselves, so also under --quiet and for cached datasets.
         print(f"[datasets] warning: SAC's last checkpoint scored no better than the random "
-              f"policy on {len(unlearned)} of {len(dataset.rewards)} tasks (ids {unlearned}): their "
-              "Medium and Expert data are not those of a learned policy; train SAC longer "
-              "(sac.total_steps)", file=sys.stderr, flush=True)
+              f"policy on {len(unlearned)} of {len(dataset.rewards)} tasks (ids {unlearned}): "
+              "their Medium and Expert data are not those of a learned policy; train SAC "
+              "longer (sac.total_steps)", file=sys.stderr, flush=True)
     return dataset
 
 
@@ -170,17 +170,17 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
     episode return of each type per task and over the training and test tasks, beside the
     data stage's record of R_random, the Expert's score and the Medium pick per task."""
     t0 = time.perf_counter()
-    ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)
+    loaded = {cfg.dataset: ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)}
     seconds = time.perf_counter() - t0
     per_type = {}
     for kind in ("medium", "expert", "mixed"):
-        dataset = load_dataset(dataset_path(cache, cfg, kind), env=env, dataset_type=kind)
+        path = dataset_path(cache, cfg, kind)
+        dataset = loaded.get(kind) or load_dataset(path, env=env, dataset_type=kind)
         per_task = dataset.episode_returns().mean(1)                  # [task]
         per_type[kind] = {"return_mean": float(per_task.mean()),
                           "return_train_tasks": float(per_task[dataset.train_ids].mean()),
                           "return_test_tasks": float(per_task[dataset.test_ids].mean()),
-                          "return_per_task": per_task.tolist(),
-                          "path": dataset_path(cache, cfg, kind)}
+                          "return_per_task": per_task.tolist(), "path": path}
     sac = dataset.metadata.get("sac", {})
     return {"env": cfg.env, "preset": cfg.preset, "data_hash": stage_hash(cfg.sac, cfg.data),
             "datasets": per_type, "seconds": seconds,
