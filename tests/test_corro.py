@@ -27,8 +27,9 @@ RESULT_KEYS = {"env", "mode", "dataset", "algo", "preset", "seed", "seeds", "con
                "test_return_mean", "test_return_se", "test_return_per_seed",
                "test_return_per_task", "test_episode_returns", "train_return_mean",
                "train_return_per_seed", "test_task_ids", "train_task_ids_evaluated",
-               "target_return", "dataset_return_mean", "meta_dt_loss_curve",
-               "test_return_curve", "stage_seconds", "device", "devices", "host"}
+               "target_return", "sac_unlearned_task_ids", "dataset_return_mean",
+               "meta_dt_loss_curve", "test_return_curve", "stage_seconds", "device", "devices",
+               "host"}
 
 
 def test_info_nce_by_hand():
