@@ -78,8 +78,11 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
 
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
-    in a fresh cache: the same numbers to the bit on CPU."""
-    _, _, out, _ = smoke_run
+    in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are
+    copied from the first run's cache (they are code, not results)."""
+    import shutil
+    _, cache, out, _ = smoke_run
+    shutil.copytree(os.path.join(cache, "xla"), tmp_path / "cache" / "xla")
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
                 "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"))
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -382,14 +385,18 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     args = ["--env", "point_robot", "--preset", "smoke", "--quiet", "--checkpoint-every", "0",
             "--set", "meta_dt.steps=1500"]
 
-    def fresh_cache(name):   # datasets reused, models trained anew
+    def fresh_cache(name, programs_of):
+        """Datasets reused, models trained anew; the compiled programs of `programs_of`'s
+        cache are copied in so that each of the five runs does not compile them again."""
         dst = tmp_path / name
         shutil.copytree(os.path.join(cache, "datasets"), dst / "datasets")
+        shutil.copytree(os.path.join(programs_of, "xla"), dst / "xla")
         return str(dst)
 
-    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", fresh_cache("c1"))
+    cache1 = fresh_cache("c1", cache)
+    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1)
     assert reference.returncode == 0, reference.stderr[-2000:]
-    cache2 = fresh_cache("c2")
+    cache2 = fresh_cache("c2", cache1)
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args, "--out",
                              str(tmp_path / "resumed"), "--cache", cache2], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -421,7 +428,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     # continues from there to the same numbers.
     no_saves = [x if x != "0" else "100000" for x in args]
     no_saves.remove("--quiet")
-    cache3 = fresh_cache("c3")
+    cache3 = fresh_cache("c3", cache1)
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *no_saves, "--out",
                              str(tmp_path / "termed"), "--cache", cache3], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
