@@ -1,6 +1,7 @@
 """The CLI end to end on the smoke preset, stage reuse, and one clear error line for bad input."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -80,9 +81,8 @@ def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
     in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are
     copied from the first run's cache (they are code, not results)."""
-    import shutil
     _, cache, out, _ = smoke_run
-    shutil.copytree(os.path.join(cache, "xla"), tmp_path / "cache" / "xla")
+    _copy_cache(cache, tmp_path / "cache", "xla")
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
                 "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"))
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -378,7 +378,6 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     """SIGKILL (then SIGTERM) a run in the middle of transformer training, rerun the same
     command: it resumes from the partial checkpoint and ends with the same numbers as an
     uninterrupted run."""
-    import shutil
     import signal
     import time
     _, cache, _, _ = smoke_run
@@ -388,10 +387,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     def fresh_cache(name, programs_of):
         """Datasets reused, models trained anew; the compiled programs of `programs_of`'s
         cache are copied in so that each of the five runs does not compile them again."""
-        dst = tmp_path / name
-        shutil.copytree(os.path.join(cache, "datasets"), dst / "datasets")
-        shutil.copytree(os.path.join(programs_of, "xla"), dst / "xla")
-        return str(dst)
+        _copy_cache(cache, tmp_path / name, "datasets")
+        return str(_copy_cache(programs_of, tmp_path / name, "xla"))
 
     cache1 = fresh_cache("c1", cache)
     reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1)
@@ -462,8 +459,11 @@ def test_nan_loss_stops_with_stage_and_step(capsys, tmp_path, smoke_run):
     assert not (out / "results.json").exists()
 
 
-def _copy_datasets(cache, tmp_path):
-    import shutil
-    dst = tmp_path / "cache"
-    shutil.copytree(os.path.join(cache, "datasets"), dst / "datasets")
+def _copy_cache(cache, dst, part):
+    """CACHE/part copied to dst/part (datasets: data reused; xla: compiled programs reused)."""
+    shutil.copytree(os.path.join(cache, part), dst / part)
     return dst
+
+
+def _copy_datasets(cache, tmp_path):
+    return _copy_cache(cache, tmp_path / "cache", "datasets")
