@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli_types import (PAPER_MJX_ENVS, choice_list, env_name, mjx_env_list,
-                                   positive_int, positive_int_list)
+from experiments.cli_types import (PAPER_MJX_ENVS, appendable_file, choice_list, env_name,
+                                   mjx_env_list, positive_int, positive_int_list)
 from metadt_jax.pipeline import use_concurrent_gpu_schedule
 from metadt_jax.seeds import SEED_PROGRAMS, seed_program_name
 
@@ -392,7 +392,8 @@ def main(argv=None) -> int:
     p.add_argument("--dtypes", default=("float32", "bfloat16"), type=dtype_list,
                    help="Meta-DT compute dtypes to time (train)")
     p.add_argument("--pipeline", default=None, metavar="ENV", type=env_name)
-    p.add_argument("--out", default=None, help="also append the JSON lines to this file")
+    p.add_argument("--out", default=None, type=appendable_file,
+                   help="also append the JSON lines to this file")
     args = p.parse_args(argv)
     what = set(args.what)
     rows = []

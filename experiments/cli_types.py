@@ -3,6 +3,7 @@ line plus one `error: argument --flag: ...` line naming what is accepted, and ex
 from __future__ import annotations
 
 import argparse
+import os
 
 # The paper's five MuJoCo benchmarks: the default env list of the benchmark CLIs.
 PAPER_MJX_ENVS = ("cheetah_vel", "cheetah_dir", "ant_dir", "hopper_param", "walker_param")
@@ -16,6 +17,31 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1; got {text!r}")
     return value
+
+
+def non_negative_seconds(text: str) -> float:
+    """A finite number of seconds >= 0 (--checkpoint-every: 0 = save after every chunk)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds >= 0; got {text!r}")
+    return value
+
+
+def appendable_file(text: str) -> str:
+    """A file path that rows can be appended to: an existing writable file, or a new file in an
+    existing writable folder (checked before any work, and nothing is created here)."""
+    folder = os.path.dirname(text) or "."
+    if os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"must be a file to append to; {text!r} is a folder")
+    if os.path.exists(text) and not os.access(text, os.W_OK):
+        raise argparse.ArgumentTypeError(f"must be a writable file; {text!r} is not writable")
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        raise argparse.ArgumentTypeError(f"must be a file in an existing writable folder; "
+                                         f"got {text!r}")
+    return text
 
 
 def positive_int_list(text: str) -> tuple:

@@ -25,6 +25,8 @@ ALGO_ORDER = ("meta_dt", "prompt_dt", "generalized_dt", "corro", "csro", "dt", "
 STUDY_FIELDS = {"context_horizon": ("world_model", "context_horizon_h"),
                 "prompt_len": ("meta_dt", "prompt_length_k"),
                 "train_tasks": ("split", "num_train_tasks")}
+# What a results.json must hold to be tabulated (experiments.run writes these and more).
+RUN_FIELDS = {"env", "dataset", "mode", "algo", "seeds", "test_return_mean", "test_return_se"}
 
 
 def bootstrap_indices(n_samples: int, n_boot: int = 2000, seed: int = 0) -> np.ndarray:
@@ -52,9 +54,36 @@ def find_runs(root: str) -> List[dict]:
             except (OSError, ValueError):
                 print(f"[report] skipping unreadable {path}", file=sys.stderr)
                 continue
+            missing = (RUN_FIELDS - set(result)) if isinstance(result, dict) else RUN_FIELDS
+            if missing:
+                print(f"[report] skipping {path}: not a run's results (missing "
+                      f"{', '.join(sorted(missing))})", file=sys.stderr)
+                continue
             result["_dir"] = directory
             runs.append(result)
     return runs
+
+
+def load_paper(path: str) -> dict:
+    """The paper's tables: a JSON object of table name -> object (a table left out has no
+    figures to show)."""
+    from metadt_jax.errors import ConfigError
+    try:
+        with open(path) as f:
+            paper = json.load(f)
+    except OSError as err:
+        raise ConfigError(f"--paper {path} cannot be read ({err.strerror}); give the paper's "
+                          "tables as JSON (experiments/paper_results.json)") from None
+    except ValueError as err:
+        raise ConfigError(f"--paper {path} is not JSON ({err})") from None
+    # Tables are objects; notes such as "_about" and "compute" are strings.
+    bad = ([k for k, v in paper.items() if not isinstance(v, (dict, str))]
+           if isinstance(paper, dict) else None)
+    if bad is None or bad:
+        raise ConfigError(f"--paper {path} must be a JSON object of the paper's tables, each an "
+                          f"object (as experiments/paper_results.json); got "
+                          + (type(paper).__name__ if bad is None else f"non-objects at {bad}"))
+    return paper
 
 
 def study_of(run: dict) -> Optional[Tuple[str, int]]:
@@ -71,10 +100,12 @@ def paper_figure(paper: dict, run_key: Tuple[str, str, str, str]) -> Optional[Tu
     # Meta-World figures sit in their own table (paper App. F).
     table = (paper.get(f"{mode}_{dataset}", {}).get(env)
              or paper.get(f"{mode}_{dataset}_metaworld", {}).get(env, {}))
+    if (env, dataset, mode) == ("ant_dir_ood", "medium", "few_shot"):
+        table = paper.get("ood_ant_dir_medium_few_shot", {})    # paper App. G, its OOD table
     if algo in table:
         return tuple(table[algo])
     if mode == "few_shot" and dataset == "medium":
-        return tuple(paper["ablation_medium"].get(env, {}).get(algo, ())) or None
+        return tuple(paper.get("ablation_medium", {}).get(env, {}).get(algo, ())) or None
     return None
 
 
@@ -115,7 +146,7 @@ def study_tables(runs: List[dict], paper: dict) -> List[str]:
             groups[(study[0], r["env"], r["dataset"], r["mode"], r["algo"])][study[1]] = r
     lines = []
     for (field, env, dataset, mode, algo), by_value in sorted(groups.items()):
-        paper_study = paper["hyperparameters_meta_dt_few_shot_medium"].get(
+        paper_study = paper.get("hyperparameters_meta_dt_few_shot_medium", {}).get(
             STUDY_FIELDS[field][1], {})
         values = paper_study.get("values", [])
         figures = paper_study.get(env, []) if (algo, dataset, mode) == (
@@ -171,11 +202,10 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
     from metadt_jax.io import write_text
     if not os.path.isdir(root):
         raise ConfigError(f"{root} is not a directory of runs")
+    paper = load_paper(paper_path)
     runs = find_runs(root)
     if not runs:
         raise ConfigError(f"no results.json under {root}: nothing to report")
-    with open(paper_path) as f:
-        paper = json.load(f)
     curves = plot_curves(runs, root)
     lines = [f"# Results under {os.path.basename(os.path.abspath(root))}", "",
              f"{len(runs)} runs. Devices: "

@@ -125,7 +125,9 @@ def main(argv=None) -> int:
         out = args.out or os.path.join("runs", f"{cfg.env}-datasets" if args.datasets_only else
                                        f"{cfg.env}-{cfg.dataset}-{cfg.algo}-{cfg.mode}-seed"
                                        f"{cfg.seed}")
-        from metadt_jax.pipeline import run, use_compilation_cache, use_concurrent_gpu_schedule
+        from metadt_jax.pipeline import (check_output_dir, run, use_compilation_cache,
+                                         use_concurrent_gpu_schedule)
+        check_output_dir(args.cache, "--cache")
         use_compilation_cache(args.cache)
         use_concurrent_gpu_schedule()
         if args.datasets_only:

@@ -27,6 +27,7 @@ import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from envs.registry import Registry
+from experiments.cli_types import non_negative_seconds
 
 STUDIES = Registry("study")
 STUDIES.register("context_horizon", ("world_model", "context_horizon", (4, 6, 8)))
@@ -108,7 +109,9 @@ def main(argv=None) -> int:
     p.add_argument("--study", default=None, help=f"one of: {', '.join(STUDIES.names())}")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE")
     p.add_argument("--cache", default="cache")
-    p.add_argument("--checkpoint-every", type=float, default=30.0)
+    p.add_argument("--checkpoint-every", type=non_negative_seconds, default=30.0,
+                   metavar="SECONDS", help="seconds between partial checkpoints of a stage "
+                   "(0: after every chunk)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     from experiments.run import error_exit, parse_overrides
@@ -120,6 +123,7 @@ def main(argv=None) -> int:
         from metadt_jax.pipeline import (check_output_dir, run, use_compilation_cache,
                                          use_concurrent_gpu_schedule)
         check_output_dir(args.out)
+        check_output_dir(args.cache, "--cache")
         use_compilation_cache(args.cache)
         use_concurrent_gpu_schedule()
         states = {}

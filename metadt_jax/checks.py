@@ -1,5 +1,7 @@
 """Config value checks shared by the Meta-DT and TD-baseline configs: each raises one
 ConfigError naming the field, what it accepts and the value it got."""
+import dataclasses
+import math
 from typing import Any, Tuple
 
 from metadt_jax.errors import ConfigError
@@ -13,6 +15,32 @@ def check(cond: bool, field: str, accepted: str, value: Any) -> None:
 def check_choice(field: str, value: Any, accepted) -> None:
     if value not in accepted:
         raise ConfigError(f"{field} must be one of {', '.join(map(str, accepted))}; got {value!r}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+# Field type name -> (what it accepts, in words; whether a value is of it). bool is not an int
+# here, an int is a float, and a float must be finite.
+_FIELD_TYPES = {
+    "bool": ("true or false", lambda v: isinstance(v, bool)),
+    "int": ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
+    "float": ("a finite number", lambda v: _is_number(v) and math.isfinite(v)),
+    "str": ("a string", lambda v: isinstance(v, str)),
+}
+
+
+def check_field_types(stage_name: str, stage: Any) -> None:
+    """Every field of the frozen config `stage` holds a value of its annotated type (a `--set`
+    value is JSON: 8.0, "no" or null must not reach the range checks or the models)."""
+    for field in dataclasses.fields(stage):
+        kind = field.type if isinstance(field.type, str) else field.type.__name__
+        if kind not in _FIELD_TYPES:
+            raise TypeError(f"{stage_name}.{field.name}: no check for field type {kind!r}")
+        accepted, holds = _FIELD_TYPES[kind]
+        check(holds(getattr(stage, field.name)), f"{stage_name}.{field.name}", accepted,
+              getattr(stage, field.name))
 
 
 def check_positive_ints(*fields: Tuple[str, Any]) -> None:

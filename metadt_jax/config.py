@@ -15,7 +15,8 @@ from typing import Any, Dict, Optional
 from envs.registry import Registry, UnknownNameError
 from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_ALGOS,
                                          baseline_presets, resolve_stages, validate_stages)
-from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
+from metadt_jax.checks import (check, check_choice, check_field_types, check_positive,
+                               check_positive_ints)
 from metadt_jax.errors import ConfigError
 from metadt_jax.presets import preset_stage_fields
 
@@ -408,6 +409,9 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
 
 def validate(cfg: RunConfig) -> None:
     s, d, w, m, e = cfg.sac, cfg.data, cfg.world_model, cfg.meta_dt, cfg.eval
+    for name, stage in vars(cfg).items():
+        if dataclasses.is_dataclass(stage):
+            check_field_types(name, stage)
     check(cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
     check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
     check_positive_ints(("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
@@ -420,9 +424,12 @@ def validate(cfg: RunConfig) -> None:
                         ("world_model.steps", w.steps), ("world_model.batch_size", w.batch_size),
                         ("world_model.valid_every", w.valid_every),
                         ("world_model.gru_hidden", w.gru_hidden),
+                        ("world_model.input_embed_dim", w.input_embed_dim),
+                        ("world_model.decoder_hidden", w.decoder_hidden),
                         ("world_model.latent_dim", w.latent_dim),
                         ("meta_dt.steps", m.steps), ("meta_dt.batch_size", m.batch_size),
                         ("meta_dt.n_layers", m.n_layers), ("meta_dt.d_model", m.d_model),
+                        ("meta_dt.n_heads", m.n_heads), ("meta_dt.mlp_dim", m.mlp_dim),
                         ("meta_dt.log_every", m.log_every),
                         ("meta_dt.demo_trajectories", m.demo_trajectories),
                         ("eval.zero_shot_episodes", e.zero_shot_episodes),
@@ -453,6 +460,8 @@ def validate(cfg: RunConfig) -> None:
     check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
           d.mixed_expert_fraction)
     check_choice("data.rollout_actions", d.rollout_actions, ROLLOUT_ACTIONS)
+    check(w.decoder_layers >= 0, "world_model.decoder_layers",
+          "an integer >= 0 (0 = a linear decoder)", w.decoder_layers)
     check(w.context_horizon >= 1, "world_model.context_horizon (h)", "an integer >= 1",
           w.context_horizon)
     check(w.steps % w.valid_every == 0, "world_model.steps",
@@ -479,7 +488,12 @@ def validate(cfg: RunConfig) -> None:
     n_train = ENVS.get(cfg.env).n_train_tasks
     check(0 <= cfg.split.train_tasks <= n_train, "split.train_tasks",
           f"in [0, {n_train}] (0 = all training tasks)", cfg.split.train_tasks)
-    check_positive(("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr))
+    check_positive(("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr),
+                   ("sac.alpha", s.alpha), ("world_model.grad_clip", w.grad_clip),
+                   ("meta_dt.grad_clip", m.grad_clip))
+    check(0 <= s.gamma < 1, "sac.gamma", "in [0, 1)", s.gamma)
+    check(0 < s.tau <= 1, "sac.tau", "in (0, 1]", s.tau)
+    check(m.weight_decay >= 0, "meta_dt.weight_decay", ">= 0", m.weight_decay)
     check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
     check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
     check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])

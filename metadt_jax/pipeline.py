@@ -54,17 +54,18 @@ def seed_keys(seeds: List[int], stream: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(jax.random.key(s), stream) for s in seeds])
 
 
-def check_output_dir(path: str) -> None:
-    """Fails before any work if `path` cannot hold the run's outputs; creates nothing."""
+def check_output_dir(path: str, flag: str = "--out") -> None:
+    """Fails before any work if the folder `path` (given as `flag`) cannot hold outputs;
+    creates nothing."""
     if os.path.exists(path) and not os.path.isdir(path):
-        raise ConfigError(f"--out {path} is a file; expected a directory (new or existing)")
+        raise ConfigError(f"{flag} {path} is a file; expected a directory (new or existing)")
     ancestor = os.path.abspath(path)
     while not os.path.exists(ancestor):
         ancestor = os.path.dirname(ancestor)
     if not os.path.isdir(ancestor):
-        raise ConfigError(f"--out {path} lies under the file {ancestor}; expected a directory")
+        raise ConfigError(f"{flag} {path} lies under the file {ancestor}; expected a directory")
     if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {path} is not writable ({ancestor} denies writing)")
+        raise ConfigError(f"{flag} {path} is not writable ({ancestor} denies writing)")
 
 
 def use_compilation_cache(cache: str) -> None:
@@ -409,6 +410,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     the background too, so that with the persistent XLA cache (`use_compilation_cache`) those
     runs, which load the trained models and only evaluate, find them compiled."""
     check_output_dir(out_dir)
+    check_output_dir(cache, "--cache")
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
                                  ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
     env = envs.make(cfg.env)

@@ -62,14 +62,17 @@ class Progress:
 
 
 def _keep_rows_up_to(path: str, done: int) -> None:
-    """Rewrites the CSV at `path` (atomically) without its rows past `done` units; removes it
-    when no row is left."""
+    """Rewrites the CSV at `path` (atomically) without its rows past `done` units, and without
+    a last row cut short by a killed process (no newline after it); removes it when no row is
+    left."""
     if not os.path.exists(path):
         return
     with open(path, newline="") as f:
-        header, *rows = list(csv.reader(f)) or [[]]
+        text = f.read()
+    complete = text if text.endswith("\n") else text[:text.rfind("\n") + 1]
+    header, *rows = list(csv.reader(io.StringIO(complete))) or [[]]
     kept = [row for row in rows if row and int(row[0]) <= done]
-    if len(kept) == len(rows):
+    if complete == text and len(kept) == len(rows):
         return
     if not kept:
         os.remove(path)

@@ -231,6 +231,16 @@ def test_out_that_is_not_writable(capsys, tmp_path, monkeypatch):
     assert not out.exists() and not (tmp_path / "c").exists()
 
 
+@pytest.mark.parametrize("extra", [[], ["--datasets-only"]])
+def test_cache_that_is_a_file(capsys, tmp_path, extra):
+    f = tmp_path / "file"
+    f.write_text("x")
+    out = tmp_path / "out"
+    _one_error_line(capsys, ["--env", "point_robot", "--preset", "smoke", "--out", str(out),
+                             "--cache", str(f), *extra], f"--cache {f} is a file")
+    assert not out.exists() and f.read_text() == "x"
+
+
 def test_out_under_a_file(capsys, tmp_path):
     f = tmp_path / "file"
     f.write_text("x")

@@ -4,7 +4,7 @@ import argparse
 
 import pytest
 
-from experiments import bench, bench_envs, bench_metaworld, physics_effect, sac_schedule
+from experiments import bench, bench_envs, bench_metaworld, physics_effect, sac_schedule, sweep
 from experiments.cli_types import choice_list, positive_int, positive_int_list
 
 
@@ -36,6 +36,13 @@ def test_value_types_by_hand():
     (sac_schedule.main, ["--env", "cheetah_vel,ant_dir"], "unknown MJX env 'cheetah_vel,ant_dir'"),
     (sac_schedule.main, ["--updates", "25,0"], "argument --updates: must be comma-separated"),
     (sac_schedule.main, ["--task-ids", "3,x"], "argument --task-ids: must be comma-separated task"),
+    (bench.main, ["--out", "/"], "argument --out: must be a file to append to; '/' is a folder"),
+    (bench.main, ["--out", "/no/such/folder/b.jsonl"],
+     "argument --out: must be a file in an existing writable folder; got '/no/such/folder/b"),
+    (sweep.main, ["--out", "s", "--envs", "point_robot", "--checkpoint-every", "-1"],
+     "argument --checkpoint-every: must be a number of seconds >= 0; got '-1'"),
+    (sweep.main, ["--out", "s", "--envs", "point_robot", "--checkpoint-every", "nan"],
+     "argument --checkpoint-every: must be a number of seconds >= 0; got 'nan'"),
 ])
 def test_bad_value_one_error_line_exit_2(capsys, main, argv, match):
     with pytest.raises(SystemExit) as exit_info:

@@ -84,6 +84,37 @@ def test_overrides_and_errors():
         resolve("point_robot", "fast")
 
 
+@pytest.mark.parametrize("stage, field, value, message", [
+    # A --set value is JSON: each of these parses, and each is of the wrong type.
+    ("meta_dt", "lr", "abc", "meta_dt.lr must be a finite number; got 'abc'"),
+    ("meta_dt", "lr", float("nan"), "meta_dt.lr must be a finite number; got nan"),
+    ("meta_dt", "seq_len", 8.0, "meta_dt.seq_len must be an integer; got 8.0"),
+    ("meta_dt", "steps", True, "meta_dt.steps must be an integer; got True"),
+    ("meta_dt", "use_context", "no", "meta_dt.use_context must be true or false; got 'no'"),
+    ("world_model", "context_horizon", None,
+     "world_model.context_horizon must be an integer; got None"),
+    ("split", "train_tasks", "x", "split.train_tasks must be an integer; got 'x'"),
+    ("meta_dt", "z_layout", 1, "meta_dt.z_layout must be a string; got 1"),
+    # Out of range (n_heads = 0 once divided d_model by zero).
+    ("meta_dt", "n_heads", 0, "meta_dt.n_heads must be an integer >= 1; got 0"),
+    ("meta_dt", "mlp_dim", 0, "meta_dt.mlp_dim must be an integer >= 1; got 0"),
+    ("world_model", "decoder_layers", -1, "world_model.decoder_layers must be an integer >= 0"),
+    ("world_model", "input_embed_dim", 0, "world_model.input_embed_dim must be an integer >= 1"),
+    ("sac", "gamma", 1.0, r"sac.gamma must be in \[0, 1\); got 1.0"),
+    ("sac", "tau", 0.0, r"sac.tau must be in \(0, 1\]; got 0.0"),
+    ("meta_dt", "weight_decay", -1e-4, "meta_dt.weight_decay must be >= 0"),
+])
+def test_wrong_types_and_ranges_are_one_config_error(stage, field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        resolve("point_robot", "smoke", overrides={stage: {field: value}})
+
+
+def test_an_int_is_a_float_and_a_zero_layer_decoder_is_linear():
+    c = resolve("point_robot", "smoke", overrides={"meta_dt": {"lr": 1},
+                                                    "world_model": {"decoder_layers": 0}})
+    assert c.meta_dt.lr == 1 and c.world_model.decoder_layers == 0
+
+
 def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)

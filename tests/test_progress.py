@@ -28,3 +28,20 @@ def test_a_resumed_stage_logs_each_step_once(tmp_path):
     # A stage that resumes where its log ends leaves the log as it is.
     Progress("meta_dt", 5, enabled=False, log_dir=str(tmp_path), resumed_at=1)
     assert _steps(path) == ([1], [7.0])
+
+
+def test_a_row_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
+    path = tmp_path / "meta_dt.csv"
+    first = Progress("meta_dt", 5, enabled=False, log_dir=str(tmp_path))
+    for step in (1, 2):
+        first.update(step, loss=float(step))
+    # Killed while writing a row, its state saved at step 2: the row's start "1,0.0" (of a
+    # longer step number) has no newline, and its step alone (1 <= 2) would keep it.
+    with open(path, "a") as f:
+        f.write("1,0.0")
+    Progress("meta_dt", 5, enabled=False, log_dir=str(tmp_path), resumed_at=2)
+    assert _steps(path) == ([1, 2], [1.0, 2.0])
+    # A header cut short leaves no log at all.
+    path.write_text("steps,sec")
+    Progress("meta_dt", 5, enabled=False, log_dir=str(tmp_path), resumed_at=2)
+    assert not path.exists()

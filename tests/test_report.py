@@ -71,6 +71,35 @@ def test_report_errors(tmp_path, capsys):
     assert main([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: no results.json under")
+    # A results.json that is not a run's (not an object, or without its fields) is skipped.
+    _write_run(str(tmp_path), "point_robot", "medium", "meta_dt", "few_shot", [-9.0, -11.0])
+    for name, text in (("list", "[1, 2]"), ("partial", '{"env": "point_robot"}')):
+        os.makedirs(tmp_path / name)
+        (tmp_path / name / "results.json").write_text(text)
+    assert main([str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "[report] skipping %s: not a run's results (missing algo, dataset, env, mode, " \
+        "seeds, test_return_mean, test_return_se)" % (tmp_path / "list" / "results.json") in err
+    assert "partial/results.json: not a run's results (missing algo, dataset, mode," in err
+    assert "| point_robot | -10.00 ± 1.00 (-10.18 ± 0.18) |" in open(tmp_path / "report.md").read()
+    # A --paper file that is not the paper's tables: one error line, no report rewritten.
+    os.remove(tmp_path / "report.md")
+    for text, message in (("[]", "must be a JSON object of the paper's tables"),
+                          ('{"few_shot_medium": [1]}', "non-objects at ['few_shot_medium']"),
+                          ("{", "is not JSON (Expecting property name"),
+                          (None, "cannot be read (No such file or directory)")):
+        if text is not None:
+            (tmp_path / "paper.json").write_text(text)
+        paper = str(tmp_path / ("paper.json" if text is not None else "absent.json"))
+        assert main([str(tmp_path), "--paper", paper]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: --paper {paper} ") and \
+            message in err[0], err
+    assert not os.path.exists(tmp_path / "report.md")
+    # Tables left out of --paper show no figure.
+    (tmp_path / "paper.json").write_text("{}")
+    assert main([str(tmp_path), "--paper", str(tmp_path / "paper.json")]) == 0
+    assert "| point_robot | -10.00 ± 1.00 (–) |" in capsys.readouterr().out
 
 
 def test_paper_figures_of_mujoco_and_metaworld_tables():
@@ -80,5 +109,8 @@ def test_paper_figures_of_mujoco_and_metaworld_tables():
     assert paper_figure(paper, ("reach", "medium", "few_shot", "meta_dt")) == (2458.83, 162.1)
     assert paper_figure(paper, ("door_lock", "medium", "few_shot", "csro")) == (2216.67, 116.84)
     assert paper_figure(paper, ("reach", "medium", "zero_shot", "meta_dt")) is None
+    # The OOD Ant-Dir split has its own table (paper App. G).
+    assert paper_figure(paper, ("ant_dir_ood", "medium", "few_shot", "meta_dt")) == (412.67, 5.15)
+    assert paper_figure(paper, ("ant_dir_ood", "medium", "zero_shot", "meta_dt")) is None
     mujoco = paper["few_shot_medium"]["cheetah_vel"]["meta_dt"]
     assert paper_figure(paper, ("cheetah_vel", "medium", "few_shot", "meta_dt")) == tuple(mujoco)

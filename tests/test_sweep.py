@@ -76,6 +76,13 @@ def test_bad_cell_fails_before_any_run(tmp_path, capsys):
     assert not out.exists()
     assert main(["--envs", "point_robot", "--study", "depth", "--out", str(out)]) == 2
     assert "unknown study 'depth'" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(["--envs", "point_robot", "--out", str(out), "--cache",
+                 str(tmp_path / "file")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: --cache {tmp_path / 'file'} is a file; expected a directory (new or "
+                   "existing)"]
+    assert not out.exists()
 
 
 def test_a_cell_knows_the_later_cells_that_only_evaluate_its_models(tmp_path):

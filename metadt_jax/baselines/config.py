@@ -14,7 +14,8 @@ import dataclasses
 from typing import Any, Dict
 
 from envs.registry import Registry
-from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
+from metadt_jax.checks import (check, check_choice, check_field_types, check_positive,
+                               check_positive_ints)
 from metadt_jax.errors import ConfigError
 
 
@@ -103,7 +104,8 @@ class CSROConfig:
 STAGES = {"td": TDConfig, "corro": CORROConfig, "csro": CSROConfig}
 CHOICES = {"negative_source": ("noise", "model"), "exploration": ("policy", "uniform")}
 
-# The TD-based algorithms: name -> (its encoder stage, the trainer module).
+# The TD-based algorithms: name -> the RunConfig field holding its encoder stage's config (the
+# builders of their stages: metadt_jax.baselines.pipeline.TD_STAGES, under the same names).
 TD_ALGOS = Registry("algo")
 TD_ALGOS.register("corro", "corro")
 TD_ALGOS.register("csro", "csro")
@@ -157,8 +159,8 @@ def baseline_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
 def resolve_stages(algo: str, fields_by_stage: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
     """The baseline stages of one run: {"td": TDConfig, algo: its encoder config} for a TD
     algorithm, {} for the DT family. `fields_by_stage` (stage -> fields: the preset's, then the
-    user's) is consumed: baseline stages are removed from it, checked for unknown fields
-    whatever the algorithm."""
+    user's) is consumed: baseline stages are removed from it, checked for unknown fields and
+    field types whatever the algorithm."""
     stages = {}
     for stage, cls in STAGES.items():
         fields = fields_by_stage.pop(stage, {})
@@ -167,6 +169,7 @@ def resolve_stages(algo: str, fields_by_stage: Dict[str, Dict[str, Any]]) -> Dic
             raise ConfigError(f"unknown {stage} field(s) {sorted(unknown)}; valid: "
                               f"{', '.join(f.name for f in dataclasses.fields(cls))}")
         stages[stage] = cls(**fields)
+        check_field_types(stage, stages[stage])
     if algo not in TD_ALGOS:
         return {}
     return {"td": stages["td"], algo: stages[algo]}
