@@ -4,7 +4,8 @@ Reward-parameterised tasks (`cheetah_vel`, `cheetah_dir`, `ant_dir`) pass the ta
 to the reward as data. Dynamics-parameterised tasks (`hopper_param`, `walker_param`) carry
 their own body_mass, body_inertia, geom_friction and dof_damping; `step` swaps those leaves
 into the shared `mjx.Model`, so under `vmap` one compiled program steps many physical systems
-(only these leaves are batched: `task_in_axes`). MJX does not recompute derived quantities
+(a task pytree holds only these leaves, so vmapping over tasks batches them and shares the
+rest of the model). MJX does not recompute derived quantities
 (e.g. body_invweight0) from edited masses, and neither did the original (mujoco-py setters);
 the CPU parity model `mj_model_for_task` is edited the same way.
 
@@ -215,7 +216,6 @@ class ParamBase(MJXLocomotion):
     reset_noise = 0.005
     episode_len = 200
     n_train_tasks, n_test_tasks = 45, 5
-    task_in_axes = {field: 0 for field in PARAM_FIELDS}
 
     def sample_tasks(self, key, n):
         keys = jax.random.split(key, len(PARAM_FIELDS))

@@ -1,6 +1,7 @@
 """Algorithms 4 and 5: few-shot and zero-shot evaluation on held-out tasks, each one compiled
-rollout (`lax.scan` over time with a fixed K-step window and mask) vmapped over tasks and
-episodes. Inputs are built by the same functions as in training (context windows, K windows,
+rollout (`lax.scan` over time with a fixed K-step window and mask) vmapped over tasks: the
+zero-shot episodes (and those prompted from demonstrations) are vmapped too, the few-shot
+episodes of a task run in sequence (a `lax.scan`, each one joining D_demo). Inputs are built by the same functions as in training (context windows, K windows,
 normalisation), and the target return G* and the state statistics come from training tasks.
 """
 from __future__ import annotations

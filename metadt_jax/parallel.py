@@ -5,7 +5,7 @@ index is the same as on one device; only the order of float additions differs.
 
 Multi-host: call `jax.distributed.initialize()` (coordinator address, process count and id
 from the cluster's environment) in every process before anything else; `jax.devices()` then
-lists all hosts' devices and the same mesh spans them (README: Multi-device training).
+lists all hosts' devices and the same mesh spans them (README: CLI, `--devices`).
 """
 from __future__ import annotations
 

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from metadt_jax.baselines import corro
+from metadt_jax.baselines.config import TD_ALGOS
+from metadt_jax.baselines.pipeline import TD_STAGES
 from metadt_jax.baselines.td_agent import (TDBatch, critic_loss, make_td3bc, masked_mean,
                                            smoothed_target_action, split_features, td3bc_actor_loss,
                                            td3bc_target, transition_stats)
@@ -177,6 +179,10 @@ def test_config_stages_and_errors():
         resolve("point_robot", "smoke", algo="corro", overrides={"td": {"batch_size": 30}})
     with pytest.raises(ConfigError, match="eval.eval_every"):
         resolve("point_robot", "smoke", algo="corro", overrides={"eval": {"eval_every": 30}})
+    with pytest.raises(ConfigError, match="corro.lr must be a finite number; got 'x'"):
+        resolve("point_robot", "smoke", algo="corro", overrides={"corro": {"lr": "x"}})
+    # Every TD algorithm --algo accepts has the builder of its stages.
+    assert sorted(TD_STAGES.names()) == sorted(TD_ALGOS.names()) == ["corro", "csro"]
 
 
 def test_cli_end_to_end_smoke(tmp_path):

@@ -5,9 +5,10 @@ import pytest
 
 import envs
 from metadt_jax.config import EvalConfig, MetaDTConfig, WorldModelConfig
-from metadt_jax.data.sampling import all_contexts, gather_window, window_indices
+from metadt_jax.data.sampling import all_contexts
 from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
-from metadt_jax.train.meta_dt import dummy_inputs, make_transformer
+from metadt_jax.train.meta_dt import (DTData, dummy_inputs, main_segment, make_transformer,
+                                      prompt_segment)
 from metadt_jax.train.world_model import make_world_model
 
 WM = WorldModelConfig(gru_hidden=8, decoder_hidden=8)
@@ -59,18 +60,42 @@ def test_zero_and_few_shot_shapes(setup):
 
 
 def test_first_few_shot_episode_has_no_prompt(setup):
-    """With an empty D_demo the prompt is masked: episode 0 of few-shot equals a zero-shot
-    episode with the same key."""
+    """Episode 0 of few-shot runs with an empty D_demo: its return is that of `run_episode`
+    with an empty bank under the same key (whatever the bank's size), while a bank holding
+    one trajectory (a prompt) changes the episode."""
     env, _, _, params, ev = setup
-    task = {"goal": jnp.array([-0.4, 0.2])}
+    n = EV.few_shot_episodes
+    tasks = env.sample_tasks(jax.random.key(6), 2)
     key = jax.random.key(5)
-    bank = ev.empty_bank(3)
-    a = ev.run_episode(params, task, key, bank)
-    b = ev.run_episode(params, task, key, ev.empty_bank(1))
-    np.testing.assert_allclose(a.rewards, b.rewards, rtol=1e-6)
+    returns = jax.jit(ev.few_shot)(params, tasks, key)                 # [2, n]
+    for i, task_key in enumerate(jax.random.split(key, 2)):            # few_shot's key split
+        task = jax.tree.map(lambda x: x[i], tasks)
+        first_key = jax.random.split(task_key, n)[0]
+        for bank in (ev.empty_bank(n), ev.empty_bank(1)):
+            episode = ev.run_episode(params, task, first_key, bank)
+            assert float(episode.rewards.sum()) == pytest.approx(float(returns[i, 0]), rel=1e-5)
+    prompted = ev.run_episode(params, task, first_key, ev.demo_bank(
+        params, episode.observations[None], episode.actions[None], episode.rewards[None]))
+    assert np.abs(np.asarray(prompted.actions - episode.actions)).max() > 1e-4
 
 
-def test_eval_window_matches_training_window():
-    w = window_indices(jnp.asarray(2), 4)
-    x = jnp.arange(1.0, 21.0)
-    np.testing.assert_allclose(gather_window(x, w), [0, 1, 2, 3])
+def test_eval_window_matches_training_window(setup):
+    """The action taken at step t of an episode is the transformer's output on the window that
+    training's `main_segment` cuts at t from the finished episode (same padding, timesteps,
+    normalisation and z), with the return slot as the evaluation sets it: (G* - sum_{i<t}
+    r_i) / rtg_scale (Alg. 4 line 8)."""
+    env, _, dt, params, ev = setup
+    task = {"goal": jnp.array([0.3, -0.6])}
+    episode = jax.jit(ev.run_episode)(params, task, jax.random.key(7), ev.empty_bank(1))
+    achieved = jnp.concatenate([jnp.zeros(1), jnp.cumsum(episode.rewards)[:-1]])
+    lift = lambda x: x[None, None]                                     # [1, 1, T, ...]
+    data = DTData(obs=lift((episode.observations - params.obs_mean) / params.obs_std),
+                  actions=lift(episode.actions / env.action_high),
+                  rtg=lift((params.target_return - achieved) / env.rtg_scale),
+                  z=lift(episode.z), demo_ids=None, demo_sums=None)
+    empty = ev.empty_bank(1)
+    no_prompt = prompt_segment(empty.rtg[0], empty.obs[0], empty.actions[0], 0, DT.prompt_len)
+    for t in (0, 2, DT.seq_len, env.episode_len - 1):    # padded, padded, full, last windows
+        segment = main_segment(data, 0, 0, t, DT.seq_len)
+        action = dt.apply(params.transformer, segment, no_prompt, 0.0)[-1] * env.action_high
+        np.testing.assert_allclose(action, episode.actions[t], rtol=1e-4, atol=1e-6)

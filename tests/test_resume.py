@@ -27,6 +27,19 @@ def _interrupt_after(monkeypatch, n_updates):
     monkeypatch.setattr(progress.Progress, "update", update)
 
 
+def _spy_restores(monkeypatch):
+    """The `done` of every partial state the loops restore (appended as they load)."""
+    restored = []
+    real_load = resumable.load_partial
+
+    def load(*args):
+        state = real_load(*args)
+        restored.append(None if state is None else int(state[1]["done"]))
+        return state
+    monkeypatch.setattr(resumable, "load_partial", load)
+    return restored
+
+
 def _same(a, b):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -44,7 +57,9 @@ def test_sac_resumes_to_the_same_checkpoints(tmp_path, monkeypatch):
         with pytest.raises(KeyboardInterrupt):
             train_sac(env, tasks, cfg, key, opts)
     assert (tmp_path / "sac.partial").exists()
+    restored = _spy_restores(monkeypatch)
     resumed = train_sac(env, tasks, cfg, key, opts)
+    assert len(restored) == 1 and 0 < restored[0] < cfg.total_steps   # resumed mid-stage
     _same(reference, resumed)
 
 
@@ -68,13 +83,12 @@ def test_dataset_policies_keep_the_sac_state_until_the_checkpoints_are_scored(tm
             build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False,
                                                   str(partial), 0.0)
     assert partial.exists()
-    restored = []
-    real_load = resumable.load_partial
-    monkeypatch.setattr(resumable, "load_partial",
-                        lambda *a: restored.append(real_load(*a)) or restored[-1])
+    restored = _spy_restores(monkeypatch)
     resumed = build_datasets.train_dataset_policies(env, split, cfg, data_cfg, False,
                                                     str(partial), 0.0)
-    assert restored and restored[0] is not None          # SAC resumed, not trained again
+    # SAC resumed from its last save (in checkpoints of 10; a slow save spaces out the next
+    # ones, so not necessarily the 9th), not trained again from 0.
+    assert len(restored) == 1 and 1 <= restored[0] <= cfg.total_steps // cfg.save_every
     assert list(tmp_path.iterdir()) == []
     _same((reference.medium, reference.expert), (resumed.medium, resumed.expert))
     assert resumed.summary["checkpoint_scores"] == reference.summary["checkpoint_scores"]
@@ -92,10 +106,15 @@ def test_world_model_resumes_to_the_same_parameters(tmp_path, monkeypatch):
     reference = train_world_models(cfg, env, data, [0, 1], LoopOptions(progress=False))
     opts = LoopOptions(str(tmp_path / "wm.partial"), "h", 0.0, progress=False)
     with monkeypatch.context() as m:
-        _interrupt_after(m, 3)
+        _interrupt_after(m, 3)          # killed in the 4th of 6 chunks of 50 steps
         with pytest.raises(KeyboardInterrupt):
             train_world_models(cfg, env, data, [0, 1], opts)
+    assert (tmp_path / "wm.partial").exists()
+    restored = _spy_restores(monkeypatch)
     resumed = train_world_models(cfg, env, data, [0, 1], opts)
+    # Resumed from its last save (at most step 150; a slow save spaces out the next ones),
+    # not trained again from 0.
+    assert len(restored) == 1 and restored[0] in (50, 100, 150)
     _same(reference, resumed)
 
 

@@ -90,11 +90,21 @@ def test_validation_uses_held_out_episodes_of_given_tasks_only():
     assert steps.max() < 10
 
 
-def test_encoder_is_zero_context_at_episode_start():
+def test_encoder_sees_only_zero_context_at_episode_start():
+    """z_0 comes from an all-padding context, so it is the same for every episode of every
+    task; z_1 sees one real transition, so it differs between tasks."""
+    from metadt_jax.models.world_model import ContextEncoder
     data = _data()
-    ctx = all_contexts(data["observations"][0, 0], data["actions"][0, 0],
-                       data["rewards"][0, 0], data["next_observations"][0, 0], 4)
-    assert float(jnp.abs(ctx.obs[0]).sum()) == 0.0 and float(jnp.abs(ctx.rewards[1, :3]).sum()) == 0
+    contexts = [all_contexts(*(data[k][task, 0] for k in ("observations", "actions", "rewards",
+                                                           "next_observations")), 4)
+                for task in (0, 1)]
+    encoder = ContextEncoder(CFG)
+    params = encoder.init(jax.random.key(0), contexts[0])
+    z = [encoder.apply(params, ctx) for ctx in contexts]               # [T, latent] each
+    zero = jax.tree.map(lambda x: jnp.zeros_like(x[:1]), contexts[0])
+    np.testing.assert_array_equal(z[0][0], z[1][0])
+    np.testing.assert_allclose(z[0][:1], encoder.apply(params, zero), rtol=1e-6)
+    assert np.abs(np.asarray(z[0][1] - z[1][1])).max() > 1e-4
 
 
 def test_context_encoder_is_the_gru_loop_without_a_device_loop():

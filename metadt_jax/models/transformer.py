@@ -100,9 +100,6 @@ class MetaDecisionTransformer(nn.Module):
     act_dim: int
     max_timestep: int
 
-    def tokens_per_step(self) -> int:
-        return 4 if (self.cfg.use_context and self.cfg.z_layout == "token") else 3
-
     @nn.compact
     def __call__(self, main: Segment, prompt: Optional[Segment] = None,
                  prompt_on: jax.Array | float = 1.0, deterministic: bool = True) -> jax.Array:

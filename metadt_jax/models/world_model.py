@@ -1,6 +1,7 @@
 """Context-aware world model (paper Sec. 4.1, App. D): a GRU context encoder E_psi over the h
-transitions before step t gives z_t; reward decoder R_phi and transition decoder T_varphi
-predict r_t and s_{t+1} from (s_t, a_t, z_t)."""
+transitions before step t gives z_t; the transition decoder T_varphi predicts s_{t+1} from
+(s_t, a_t, z_t), and the reward decoder R_phi predicts r_t from (s_t, a_t, s_{t+1}, z_t) as in
+App. D and the original (from (s_t, a_t, z_t) with reward_uses_next_state=False)."""
 from __future__ import annotations
 
 from typing import NamedTuple

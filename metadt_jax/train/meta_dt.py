@@ -3,8 +3,9 @@
 `prepare_training_data` turns the training-task dataset and a frozen world model into on-device
 arrays (normalised states, scaled actions and returns-to-go, z of every step, the top-return
 demo set of each task and the world-model window errors of its trajectories).
-`make_meta_dt_train(cfg, ...)` returns pure functions of one seed (vmap them over seeds):
-`init(key) -> state` and `run(state, n) -> (state, mean loss)`, batches sampled inside jit.
+`make_meta_dt_train(cfg, ...)` returns `(model, init, run)`: the transformer and pure
+functions of one seed (vmap them over seeds), `init(key) -> state` and
+`run(state, data, n_steps) -> (state, mean loss)`, batches sampled inside jit.
 """
 from __future__ import annotations
 
@@ -73,8 +74,8 @@ def prepare_training_data(cfg: MetaDTConfig, wm_cfg: WorldModelConfig, wm, wm_pa
     return DTData(normalizer(obs), act / action_high, returns, z, demo_ids, sums)
 
 
-def main_segment(data: DTData, task, episode, t, K: int) -> tuple:
-    """The K-step window ending at t of (task, episode) and its target actions."""
+def main_segment(data: DTData, task, episode, t, K: int) -> Segment:
+    """The K-step window ending at t of (task, episode); its `actions` are also the targets."""
     w = window_indices(t, K)
     seg = Segment(rtg=gather_window(data.rtg[task, episode], w),
                   obs=gather_window(data.obs[task, episode], w),
