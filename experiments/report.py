@@ -76,13 +76,14 @@ def load_paper(path: str) -> dict:
                           "tables as JSON (experiments/paper_results.json)") from None
     except ValueError as err:
         raise ConfigError(f"--paper {path} is not JSON ({err})") from None
+    expected = (f"--paper {path} must be a JSON object of the paper's tables, each an object "
+                "(as experiments/paper_results.json); got ")
+    if not isinstance(paper, dict):
+        raise ConfigError(expected + type(paper).__name__)
     # Tables are objects; notes such as "_about" and "compute" are strings.
-    bad = ([k for k, v in paper.items() if not isinstance(v, (dict, str))]
-           if isinstance(paper, dict) else None)
-    if bad is None or bad:
-        raise ConfigError(f"--paper {path} must be a JSON object of the paper's tables, each an "
-                          f"object (as experiments/paper_results.json); got "
-                          + (type(paper).__name__ if bad is None else f"non-objects at {bad}"))
+    bad = [k for k, v in paper.items() if not isinstance(v, (dict, str))]
+    if bad:
+        raise ConfigError(expected + f"non-objects at {bad}")
     return paper
 
 

@@ -96,10 +96,9 @@ class _PolicyStage(NamedTuple):
 def _corro_stages(inputs: _StageInputs) -> _PolicyStage:
     """CORRO: the optional CVAE negative model, the InfoNCE encoder (both trained or loaded
     here), then TD3+BC on [s, z] with the frozen encoder's z of every transition."""
-    c, data, stats, seeds, opts = inputs.cfg.corro, inputs.data, inputs.stats, inputs.seeds, \
-        inputs.opts
-    td_cfg, model_dir, obs_dim, act_dim = inputs.cfg.td, inputs.model_dir, inputs.obs_dim, \
-        inputs.act_dim
+    c, td_cfg = inputs.cfg.corro, inputs.cfg.td
+    data, stats, seeds, opts = inputs.data, inputs.stats, inputs.seeds, inputs.opts
+    model_dir, obs_dim, act_dim = inputs.model_dir, inputs.obs_dim, inputs.act_dim
     model_params, model_hash = None, None
     if c.negative_source == "model":
         t0 = time.perf_counter()
