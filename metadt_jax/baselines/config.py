@@ -14,8 +14,7 @@ import dataclasses
 from typing import Any, Dict
 
 from envs.registry import Registry
-from metadt_jax.checks import (check, check_choice, check_field_types, check_positive,
-                               check_positive_ints)
+from metadt_jax.checks import check, check_choice, check_positive, check_positive_ints
 from metadt_jax.errors import ConfigError
 
 
@@ -159,8 +158,8 @@ def baseline_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
 def resolve_stages(algo: str, fields_by_stage: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
     """The baseline stages of one run: {"td": TDConfig, algo: its encoder config} for a TD
     algorithm, {} for the DT family. `fields_by_stage` (stage -> fields: the preset's, then the
-    user's) is consumed: baseline stages are removed from it, checked for unknown fields and
-    field types whatever the algorithm."""
+    user's) is consumed: baseline stages are removed from it, checked for unknown fields
+    whatever the algorithm (their field types: `metadt_jax.config.validate`, where used)."""
     stages = {}
     for stage, cls in STAGES.items():
         fields = fields_by_stage.pop(stage, {})
@@ -169,7 +168,6 @@ def resolve_stages(algo: str, fields_by_stage: Dict[str, Dict[str, Any]]) -> Dic
             raise ConfigError(f"unknown {stage} field(s) {sorted(unknown)}; valid: "
                               f"{', '.join(f.name for f in dataclasses.fields(cls))}")
         stages[stage] = cls(**fields)
-        check_field_types(stage, stages[stage])
     if algo not in TD_ALGOS:
         return {}
     return {"td": stages["td"], algo: stages[algo]}
