@@ -17,16 +17,13 @@ def check_choice(field: str, value: Any, accepted) -> None:
         raise ConfigError(f"{field} must be one of {', '.join(map(str, accepted))}; got {value!r}")
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 # Field type name -> (what it accepts, in words; whether a value is of it). bool is not an int
 # here, an int is a float, and a float must be finite.
 _FIELD_TYPES = {
     "bool": ("true or false", lambda v: isinstance(v, bool)),
     "int": ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
-    "float": ("a finite number", lambda v: _is_number(v) and math.isfinite(v)),
+    "float": ("a finite number", lambda v: isinstance(v, (int, float))
+              and not isinstance(v, bool) and math.isfinite(v)),
     "str": ("a string", lambda v: isinstance(v, str)),
 }
 
@@ -39,8 +36,8 @@ def check_field_types(stage_name: str, stage: Any) -> None:
         if kind not in _FIELD_TYPES:
             raise TypeError(f"{stage_name}.{field.name}: no check for field type {kind!r}")
         accepted, holds = _FIELD_TYPES[kind]
-        check(holds(getattr(stage, field.name)), f"{stage_name}.{field.name}", accepted,
-              getattr(stage, field.name))
+        value = getattr(stage, field.name)
+        check(holds(value), f"{stage_name}.{field.name}", accepted, value)
 
 
 def check_positive_ints(*fields: Tuple[str, Any]) -> None:
