@@ -41,6 +41,17 @@ def gym_model_path(name: str) -> str:
 PHYSICS = ("fast", "exact")
 FAST_SOLVER_ITERATIONS, FAST_LS_ITERATIONS = 4, 8
 
+# The matmul precision the physics is traced under. MJX's dynamics are float32 matrix products
+# (mass matrix, constraint Jacobians), which JAX's default precision runs in TF32 (10-bit
+# mantissa) on Ampere and later GPUs. Under TF32 on an H200, Walker-Param (fast physics)
+# diverged to NaN in the uniform-random episodes of 12 of its 50 tasks (100 episodes each) and
+# in SAC's training on 23. On CPU, which computes in float32, random episodes stay finite;
+# rounding the inputs of some of the products to TF32 there makes 3 tasks NaN. "highest"
+# keeps the products in float32, as MuJoCo Playground advises for MJX on these GPUs. Only
+# env.reset and env.step are scoped, so the networks' matmuls keep the backend's default;
+# "default" gives the physics JAX's own choice too.
+MATMUL_PRECISIONS = ("highest", "default")
+
 
 def load_model(xml: str, timestep: float | None, physics: str) -> mujoco.MjModel:
     if physics not in PHYSICS:
@@ -65,8 +76,11 @@ class MJXLocomotion(Env):
     reset_noise: float = 0.1
     action_high = 1.0
 
-    def __init__(self, physics: str = "fast"):
-        self.physics = physics
+    def __init__(self, physics: str = "fast", matmul_precision: str = "highest"):
+        if matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(f"matmul_precision must be one of {', '.join(MATMUL_PRECISIONS)}; "
+                             f"got {matmul_precision!r}")
+        self.physics, self.matmul_precision = physics, matmul_precision
         model = load_model(self.xml, self.timestep, physics)
         self.mj_model = model
         self.mjx_model = mjx.put_model(model)
@@ -79,6 +93,14 @@ class MJXLocomotion(Env):
         return self.mjx_model
 
     def reset(self, key, task):
+        with jax.default_matmul_precision(self.matmul_precision):
+            return self._reset(key, task)
+
+    def step(self, state, action):
+        with jax.default_matmul_precision(self.matmul_precision):
+            return self._step(state, action)
+
+    def _reset(self, key, task):
         k_pos, k_vel = jax.random.split(key)
         n = self.reset_noise
         qpos = self.init_qpos + jax.random.uniform(k_pos, self.init_qpos.shape, minval=-n,
@@ -93,7 +115,7 @@ class MJXLocomotion(Env):
         return State(obs=self.observe(data), reward=jnp.zeros(()), done=jnp.array(False),
                      t=jnp.zeros((), jnp.int32), physics=data, task=task)
 
-    def step(self, state, action):
+    def _step(self, state, action):
         model = self.task_model(state.task)
         action = jnp.clip(action, -self.action_high, self.action_high)
         before = state.physics
@@ -119,8 +141,8 @@ class CheetahBase(MJXLocomotion):
     frame_skip = 5
     obs_dim, act_dim, episode_len = 20, 6, 200
 
-    def __init__(self, physics: str = "fast"):
-        super().__init__(physics)
+    def __init__(self, physics: str = "fast", matmul_precision: str = "highest"):
+        super().__init__(physics, matmul_precision)
         self.torso = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
 
     def observe(self, data):
@@ -161,11 +183,11 @@ class AntDir(MJXLocomotion):
     n_train_tasks, n_test_tasks = 45, 5
 
     def __init__(self, contact_cost_weight: float = 0.0, max_angle: float = 2 * np.pi,
-                 physics: str = "fast"):
+                 physics: str = "fast", matmul_precision: str = "highest"):
         """contact_cost_weight: the gym term 5e-4·Σclip(cfrc_ext, -1, 1)² read zeros in the
         original, so its default is 0 here; > 0 computes it (mjx.rne_postconstraint).
         max_angle: directions U[0, max_angle) (the OOD split trains on [0, 1.5π])."""
-        super().__init__(physics)
+        super().__init__(physics, matmul_precision)
         self.contact_cost_weight, self.max_angle = contact_cost_weight, max_angle
 
     def sample_tasks(self, key, n):

@@ -123,3 +123,35 @@ def test_ant_dir_ood_split():
     assert angles[split.train_ids].max() <= 1.5 * np.pi
     assert angles[split.test_ids].min() >= 1.5 * np.pi and angles[split.test_ids].max() < 2 * np.pi
     assert len(split.train_ids) == 45 and len(split.test_ids) == 5
+
+
+@pytest.mark.parametrize("precision, expected", [("highest", "HIGHEST"), ("default", "DEFAULT")])
+def test_physics_is_traced_at_its_matmul_precision(precision, expected):
+    """Every matrix product of reset and step carries the env's precision ("highest" by
+    default: TF32 made Walker-Param diverge on GPU), whatever the caller's default is."""
+    env = envs.make("walker_param", matmul_precision=precision)
+    task = jax.tree.map(lambda x: x[0], env.sample_tasks(jax.random.key(0), 1))
+    state = jax.eval_shape(env.reset, jax.random.key(1), task)     # traced, not run
+    for jaxpr in (jax.make_jaxpr(env.reset)(jax.random.key(1), task),
+                  jax.make_jaxpr(env.step)(state, np.zeros(env.act_dim, np.float32))):
+        dots = [e for e in _equations(jaxpr.jaxpr) if e.primitive.name == "dot_general"]
+        assert dots
+        for eqn in dots:
+            assert {p.name for p in eqn.params["precision"]} == {expected}
+
+
+def _equations(jaxpr):
+    """Every equation of a jaxpr, those of its sub-jaxprs (loops, conds) included."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                if hasattr(sub, "jaxpr"):
+                    yield from _equations(getattr(sub.jaxpr, "jaxpr", sub.jaxpr))
+                elif hasattr(sub, "eqns"):
+                    yield from _equations(sub)
+
+
+def test_matmul_precision_is_checked():
+    with pytest.raises(ValueError, match="matmul_precision must be one of highest, default"):
+        envs.make("hopper_param", matmul_precision="tf32")

@@ -9,11 +9,12 @@ import envs
 from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_policies,
                                                mix_episodes, save_dataset_policies,
                                                select_medium, tasks_expert_not_above_random,
-                                               train_dataset_policies)
+                                               train_dataset_policies, train_sac)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
 from metadt_jax.config import SACConfig, resolve
-from metadt_jax.errors import ConfigError, DatasetError
+from metadt_jax.errors import ConfigError, DatasetError, NonFiniteError
+from metadt_jax.resumable import LoopOptions
 
 
 def test_select_medium_by_hand():
@@ -91,6 +92,17 @@ def test_sac_vmapped_over_tasks_runs_and_checkpoints():
     assert traj.observations.shape == (3, 2, 20, 2) and traj.rewards.shape == (3, 2, 20)
     assert float(jnp.abs(traj.actions).max()) <= 0.1 + 1e-6
     np.testing.assert_allclose(traj.next_observations[:, :, :-1], traj.observations[:, :, 1:])
+
+
+def test_sac_stops_at_the_first_call_whose_episodes_are_not_finite():
+    """A task whose simulation gives NaN (here a NaN goal, so a NaN reward from the first step)
+    ends the stage after SAC's first call, naming that task, instead of scoring it."""
+    env = envs.make("point_robot")
+    cfg = SACConfig(total_steps=200, warmup_steps=20, save_every=20, hidden=16, batch_size=16)
+    tasks = env.sample_tasks(jax.random.key(0), 3)
+    tasks = {"goal": tasks["goal"].at[1].set(jnp.nan)}
+    with pytest.raises(NonFiniteError, match=r"by env step 20 on 1 of 3 tasks \(ids \[1\]\)"):
+        train_sac(env, tasks, cfg, jax.random.key(1), LoopOptions(progress=False))
 
 
 def test_deterministic_rollout_actions_take_the_mode():

@@ -31,7 +31,7 @@ from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_s
 from metadt_jax.compile_ahead import compile_ahead
 from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
-from metadt_jax.errors import DatasetError
+from metadt_jax.errors import DatasetError, NonFiniteError
 from metadt_jax.io import atomic_path
 from metadt_jax.resumable import LoopOptions, run_resumable
 
@@ -57,9 +57,18 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     def advance(carry, done, n):
         sac, checkpoints, returns = carry
         sac, ckpt, ret = run(sac, n)
+        ret = np.asarray(ret)                                 # [task, episodes of this call]
+        diverged = np.where(~np.isfinite(ret).all(1))[0]
+        if diverged.size:
+            # A NaN state or update poisons that task's replay buffer and actor for good: stop
+            # here rather than score and roll out the rest of the stage on it.
+            raise NonFiniteError(
+                f"SAC's training episodes became NaN or inf by env step "
+                f"{(done + n) * cfg.save_every} on {diverged.size} of {n_tasks} tasks (ids "
+                f"{diverged.tolist()}): the simulation or the SAC update diverged")
         checkpoints = jax.tree.map(lambda b, c: write(b, c, done), checkpoints, ckpt)
         returns = write(returns, ret, done * cfg.save_every // env.episode_len)
-        return (sac, checkpoints, returns), {"episode_return": float(np.mean(np.asarray(ret)))}
+        return (sac, checkpoints, returns), {"episode_return": float(ret.mean())}
 
     _, checkpoints, returns = run_resumable(
         "sac", n_ckpt, max(1, n_ckpt // 10 // per_round) * per_round,
