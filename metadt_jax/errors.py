@@ -19,7 +19,8 @@ class CheckpointError(MetaDTError):
 
 
 class NonFiniteError(MetaDTError):
-    """A loss became NaN or inf; the message names the stage and step."""
+    """A loss or SAC's training episodes became NaN or inf; the message names the stage and
+    step (and SAC's tasks)."""
 
 
 USER_ERRORS = (MetaDTError, UnknownNameError)
