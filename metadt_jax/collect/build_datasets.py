@@ -57,8 +57,8 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     def advance(carry, done, n):
         sac, checkpoints, returns = carry
         sac, ckpt, ret = run(sac, n)
-        ret = np.asarray(ret)                                 # [task, episodes of this call]
-        diverged = np.where(~np.isfinite(ret).all(1))[0]
+        host_ret = np.asarray(ret)                            # [task, episodes of this call]
+        diverged = np.where(~np.isfinite(host_ret).all(1))[0]
         if diverged.size:
             # A NaN state or update poisons that task's replay buffer and actor for good: stop
             # here rather than score and roll out the rest of the stage on it.
@@ -68,7 +68,7 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
                 f"{diverged.tolist()}): the simulation or the SAC update diverged")
         checkpoints = jax.tree.map(lambda b, c: write(b, c, done), checkpoints, ckpt)
         returns = write(returns, ret, done * cfg.save_every // env.episode_len)
-        return (sac, checkpoints, returns), {"episode_return": float(ret.mean())}
+        return (sac, checkpoints, returns), {"episode_return": float(host_ret.mean())}
 
     _, checkpoints, returns = run_resumable(
         "sac", n_ckpt, max(1, n_ckpt // 10 // per_round) * per_round,
