@@ -53,7 +53,7 @@ def bench_env(name: str, batch: int, steps: int, repeats: int, physics: str = "f
         def step(data, k):
             ctrl = jax.random.uniform(k, (batch, env.act_dim), minval=-1.0, maxval=1.0)
             data = data.replace(ctrl=ctrl)
-            with jax.default_matmul_precision(matmul_precision):
+            with jax.default_matmul_precision(env.matmul_precision):   # as env.step
                 for _ in range(env.frame_skip):
                     data = jax.vmap(mjx.step, in_axes=(None, 0))(env.mjx_model, data)
             return data, data.qpos[:, 0].sum()

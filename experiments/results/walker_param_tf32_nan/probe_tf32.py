@@ -37,21 +37,16 @@ if ROUNDING == "tf32":
     jax.lax.dot_general = tf32_dot
 
 import envs  # noqa: E402  (after the patch, so the env's modules see it)
+from metadt_jax.collect.rollout import random_policy, rollout_episode  # noqa: E402
 
 env = envs.make("walker_param")
 tasks = jax.tree.map(jnp.asarray, env.task_split().tasks)
 
 
 def episode(key, task):
-    state = env.reset(key, task)
-
-    def step(state, k):
-        state = env.step(state, env.random_action(k))
-        return state, (state.reward, jnp.isfinite(state.obs).all())
-
-    _, (rewards, finite) = jax.lax.scan(step, state, jax.random.split(jax.random.fold_in(key, 1),
-                                                                      env.episode_len))
-    return rewards.sum(), finite.all()
+    """The data stage's uniform-random episode (its R_random): (return, all obs finite)."""
+    traj = rollout_episode(env, random_policy(env), None, task, key)
+    return traj.rewards.sum(), jnp.isfinite(traj.next_observations).all()
 
 
 # At most 10 episodes per task in one call: one XLA:CPU program of thousands of MJX episodes
