@@ -100,6 +100,11 @@ class Env(abc.ABC):
     def step(self, state: State, action: jax.Array) -> State:
         ...
 
+    def simulator_settings(self) -> dict:
+        """Constructor settings that change the simulated dynamics (none here). The data stage
+        hashes them with its configs, so a cache never serves data simulated otherwise."""
+        return {}
+
     def task_split(self, seed: int = TASK_SPLIT_SEED) -> TaskSplit:
         n = self.n_train_tasks + self.n_test_tasks
         tasks = on_cpu(lambda: self.sample_tasks(jax.random.key(seed), n))

@@ -88,6 +88,9 @@ class MJXLocomotion(Env):
         self.init_qpos = jnp.asarray(model.qpos0)
         self.init_qvel = jnp.zeros(model.nv)
 
+    def simulator_settings(self) -> dict:
+        return {"physics": self.physics, "matmul_precision": self.matmul_precision}
+
     # Per-task model leaves (none for reward-parameterised tasks).
     def task_model(self, task) -> mjx.Model:
         return self.mjx_model

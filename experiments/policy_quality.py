@@ -59,12 +59,13 @@ def main(argv=None) -> int:
     from experiments.run import error_exit
     try:
         import envs
-        from metadt_jax.collect.build_datasets import load_dataset_policies
-        from metadt_jax.config import resolve, stage_hash
+        from metadt_jax.collect.build_datasets import data_stage_hash, load_dataset_policies
+        from metadt_jax.config import resolve
         cfg = resolve(args.env, args.preset)
         env = envs.make(args.env)
         split = env.task_split()
-        policies = load_dataset_policies(args.policies, stage_hash(cfg.sac, cfg.data), split)
+        policies = load_dataset_policies(args.policies, data_stage_hash(env, cfg.sac, cfg.data),
+                                         split)
         tasks = jax.tree.map(jnp.asarray, split.tasks)
         print(json.dumps({"env": args.env, "policies": args.policies,
                           "episodes_per_task": args.episodes,

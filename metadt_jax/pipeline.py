@@ -21,8 +21,8 @@ import numpy as np
 
 import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
-from metadt_jax.collect.build_datasets import (load_dataset_policies, rollout_datasets,
-                                               save_dataset_policies,
+from metadt_jax.collect.build_datasets import (data_stage_hash, load_dataset_policies,
+                                               rollout_datasets, save_dataset_policies,
                                                tasks_expert_not_above_random,
                                                train_dataset_policies)
 from metadt_jax.compile_ahead import compile_ahead
@@ -112,9 +112,10 @@ def use_concurrent_gpu_schedule() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_GPU_SCHEDULE}".strip()
 
 
-def dataset_path(cache: str, cfg: RunConfig, dataset_type: str) -> str:
-    return os.path.join(cache, "datasets", f"{cfg.env}-{stage_hash(cfg.sac, cfg.data)}",
-                        f"{dataset_type}.npz")
+def dataset_path(cache: str, cfg: RunConfig, dataset_type: str, env) -> str:
+    """env: `envs.make(cfg.env)`, whose simulator settings are part of the data's hash."""
+    folder = f"{cfg.env}-{data_stage_hash(env, cfg.sac, cfg.data)}"
+    return os.path.join(cache, "datasets", folder, f"{dataset_type}.npz")
 
 
 def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
@@ -124,10 +125,11 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
     out of the dataset policies (`policies.npz` beside them: each task's Medium and Expert SAC
     actor), which SAC trains only when that file is absent, so a cache that holds the few-MB
     policies file alone regenerates the datasets in seconds."""
-    paths = {t: dataset_path(cache, cfg, t) for t in ("medium", "expert", "mixed")}
+    paths = {t: dataset_path(cache, cfg, t, env) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
         folder = os.path.dirname(paths["medium"])
-        policies_path, data_hash = policies_file(folder), stage_hash(cfg.sac, cfg.data)
+        policies_path = policies_file(folder)
+        data_hash = data_stage_hash(env, cfg.sac, cfg.data)
         split = env.task_split()
         trained = not os.path.exists(policies_path)
         if trained:
@@ -175,7 +177,7 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
     seconds = time.perf_counter() - t0
     per_type = {}
     for kind in ("medium", "expert", "mixed"):
-        path = dataset_path(cache, cfg, kind)
+        path = dataset_path(cache, cfg, kind, env)
         dataset = loaded.get(kind) or load_dataset(path, env=env, dataset_type=kind)
         per_task = dataset.episode_returns().mean(1)                  # [task]
         per_type[kind] = {"return_mean": float(per_task.mean()),
@@ -183,7 +185,8 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
                           "return_test_tasks": float(per_task[dataset.test_ids].mean()),
                           "return_per_task": per_task.tolist(), "path": path}
     sac = dataset.metadata.get("sac", {})
-    return {"env": cfg.env, "preset": cfg.preset, "data_hash": stage_hash(cfg.sac, cfg.data),
+    return {"env": cfg.env, "preset": cfg.preset,
+            "data_hash": data_stage_hash(env, cfg.sac, cfg.data),
             "datasets": per_type, "seconds": seconds,
             # The time of the SAC run that made these data (kept by a reused cache); `seconds`
             # is this call's, the whole stage when nothing was cached.
@@ -393,7 +396,7 @@ def expert_demos(cfg: RunConfig, env, cache: str, task_ids: np.ndarray):
     [task, N, T, ...]; None for the other algorithms."""
     if not needs_expert_demos(cfg.meta_dt):
         return None
-    expert = load_dataset(dataset_path(cache, cfg, "expert"), env=env, dataset_type="expert")
+    expert = load_dataset(dataset_path(cache, cfg, "expert", env), env=env, dataset_type="expert")
     top = np.argsort(-expert.episode_returns()[task_ids], 1)[:, :cfg.meta_dt.demo_trajectories]
     return tuple(jnp.asarray(getattr(expert, name)[task_ids[:, None], top])
                  for name in ("observations", "actions", "rewards"))
@@ -568,7 +571,7 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
         raise ConfigError(f"load_trained loads the DT family's models; {cfg.algo} is a TD "
                           "baseline (metadt_jax.baselines)")
     env = envs.make(cfg.env)
-    path = dataset_path(cache, cfg, cfg.dataset)
+    path = dataset_path(cache, cfg, cfg.dataset, env)
     if not os.path.exists(path):
         raise ConfigError(f"{path} does not exist: this cache holds no {cfg.dataset} dataset "
                           f"of this config (make it with experiments.run and --cache {cache})")

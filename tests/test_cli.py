@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+import envs
 from experiments.run import main
 from metadt_jax.config import resolve
 from metadt_jax.data.dataset import load_dataset
@@ -15,6 +16,9 @@ from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, dataset_path,
                                  use_concurrent_gpu_schedule)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# The env of the smoke runs here; its simulator settings are part of the data hash.
+POINT_ROBOT = envs.make("point_robot")
 
 
 def _cli(*args, cwd=None):
@@ -140,8 +144,8 @@ def test_unlearned_tasks_are_named_under_quiet_and_in_results(tmp_path, smoke_ru
     assert main(["--env", "point_robot", "--preset", "smoke", "--quiet", "--out", str(out),
                  "--cache", cache, "--num-seeds", "2"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
-    summary = load_dataset(dataset_path(cache, resolve("point_robot", "smoke"), "medium")
-                           ).metadata["sac"]
+    summary = load_dataset(dataset_path(cache, resolve("point_robot", "smoke"), "medium",
+                                        POINT_ROBOT)).metadata["sac"]
     ids = [i for i, (e, r) in enumerate(zip(summary["expert_return"], summary["random_return"]))
            if e <= r]
     assert ids and err == [f"[datasets] warning: SAC's last checkpoint scored no better than "
@@ -163,7 +167,7 @@ def test_datasets_only_reports_the_cached_data_and_stops(tmp_path, smoke_run, ca
     assert sorted(os.listdir(out)) == ["datasets.json"]            # no model, no results.json
     cfg = resolve("point_robot", "smoke")
     for kind in ("medium", "expert", "mixed"):
-        data = load_dataset(dataset_path(cache, cfg, kind))
+        data = load_dataset(dataset_path(cache, cfg, kind, POINT_ROBOT))
         per_task = data.rewards.sum(-1).mean(1)
         got = report["datasets"][kind]
         np.testing.assert_allclose(got["return_per_task"], per_task, rtol=1e-6)
@@ -254,9 +258,9 @@ def _seed_cache_with(tmp_path, smoke_run, content_fn, files=("medium.npz", "expe
     through content_fn; returns its path."""
     _, cache, _, _ = smoke_run
     cfg = resolve("point_robot", "smoke")
-    src_dir = os.path.dirname(dataset_path(cache, cfg, "medium"))
+    src_dir = os.path.dirname(dataset_path(cache, cfg, "medium", POINT_ROBOT))
     new_cache = str(tmp_path / "cache")
-    dst_dir = os.path.dirname(dataset_path(new_cache, cfg, "medium"))
+    dst_dir = os.path.dirname(dataset_path(new_cache, cfg, "medium", POINT_ROBOT))
     os.makedirs(dst_dir)
     for i, name in enumerate(files):
         data = open(os.path.join(src_dir, name), "rb").read()
@@ -275,7 +279,6 @@ def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
 def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, monkeypatch):
     """The policies file (each task's Medium and Expert actor) is all a cache needs: the three
     datasets come back bit-identical, metadata included, without SAC."""
-    import envs
     from metadt_jax import pipeline
     from metadt_jax.data.dataset import load_dataset
 
@@ -289,8 +292,8 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
     monkeypatch.setattr(pipeline, "train_dataset_policies", no_sac)
     pipeline.ensure_datasets(cfg, envs.make("point_robot"), new_cache, progress=False)
     for t in ("medium", "expert", "mixed"):
-        old = load_dataset(dataset_path(cache, cfg, t))
-        new = load_dataset(dataset_path(new_cache, cfg, t))
+        old = load_dataset(dataset_path(cache, cfg, t, POINT_ROBOT))
+        new = load_dataset(dataset_path(new_cache, cfg, t, POINT_ROBOT))
         assert new.metadata == old.metadata
         for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
             np.testing.assert_array_equal(getattr(new, name), getattr(old, name))
@@ -363,20 +366,19 @@ def test_test_task_data_never_reaches_training(tmp_path, smoke_run):
     import numpy as np
     from metadt_jax.data.dataset import ARRAY_NAMES, load_dataset, make_dataset, save_dataset
     from metadt_jax.pipeline import run
-    import envs
     _, cache, out, _ = smoke_run
     cfg = resolve("point_robot", "smoke", num_seeds=2)
     env = envs.make("point_robot")
     fresh = str(tmp_path / "cache")
     for t in ("medium", "expert", "mixed"):
-        ds = load_dataset(dataset_path(cache, cfg, t))
+        ds = load_dataset(dataset_path(cache, cfg, t, POINT_ROBOT))
         arrays = {n: np.array(getattr(ds, n)) for n in ARRAY_NAMES}
         for n in ("observations", "actions", "rewards", "next_observations"):
             arrays[n][ds.test_ids] = 123.0
         meta = ds.metadata
         poisoned = make_dataset(arrays, env=env, dataset_type=t, split_json=meta["split"],
                                 generator=meta["generator"], extra={"sac": meta["sac"]})
-        save_dataset(dataset_path(fresh, cfg, t), poisoned)
+        save_dataset(dataset_path(fresh, cfg, t, POINT_ROBOT), poisoned)
     results = run(cfg, str(tmp_path / "out"), cache=fresh, progress=False)
     reference = json.load(open(os.path.join(out, "results.json")))
     assert results["test_return_per_seed"] == reference["test_return_per_seed"]

@@ -2,6 +2,7 @@ import dataclasses
 
 import pytest
 
+import envs
 from envs import UnknownNameError
 from metadt_jax.config import resolve, stage_hash
 from metadt_jax.errors import ConfigError
@@ -119,6 +120,20 @@ def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)
     assert stage_hash(a.sac) == stage_hash(resolve("point_robot", "smoke", seed=3).sac)
+
+
+def test_the_data_hash_holds_the_simulator_settings():
+    """MJX data simulated under other physics or matmul precision never share a cache folder;
+    an env without settings (Point-Robot) hashes its configs alone, as before they existed."""
+    from metadt_jax.collect.build_datasets import data_stage_hash
+    cfg = resolve("cheetah_vel", "paper")
+    hashes = {data_stage_hash(envs.make("cheetah_vel", physics=physics, matmul_precision=p),
+                              cfg.sac, cfg.data)
+              for physics in ("fast", "exact") for p in ("highest", "default")}
+    assert len(hashes) == 4
+    point = resolve("point_robot", "smoke")
+    assert data_stage_hash(envs.make("point_robot"), point.sac, point.data) == stage_hash(
+        point.sac, point.data)
 
 
 def test_a_field_marked_hash_omits_default_keeps_the_hashes_at_its_default():

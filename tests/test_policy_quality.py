@@ -7,10 +7,11 @@ import numpy as np
 
 import envs
 from experiments.policy_quality import main, policy_returns
-from metadt_jax.collect.build_datasets import DatasetPolicies, save_dataset_policies
+from metadt_jax.collect.build_datasets import (DatasetPolicies, data_stage_hash,
+                                               save_dataset_policies)
 from metadt_jax.collect.rollout import rollout_episodes
 from metadt_jax.collect.sac import Actor, make_policy
-from metadt_jax.config import resolve, stage_hash
+from metadt_jax.config import resolve
 
 
 def _policies_file(tmp_path):
@@ -23,7 +24,7 @@ def _policies_file(tmp_path):
     policies = DatasetPolicies(init(jax.random.split(jax.random.key(0), n)),
                                init(jax.random.split(jax.random.key(1), n)), {})
     path = str(tmp_path / "policies.npz")
-    save_dataset_policies(path, policies, stage_hash(cfg.sac, cfg.data), split)
+    save_dataset_policies(path, policies, data_stage_hash(env, cfg.sac, cfg.data), split)
     return path, cfg, env, split, policies
 
 

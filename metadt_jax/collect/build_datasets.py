@@ -36,6 +36,13 @@ from metadt_jax.io import atomic_path
 from metadt_jax.resumable import LoopOptions, run_resumable
 
 
+def data_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
+    """The data stage's output hash: its configs and the env's simulator settings (an env
+    without any, such as Point-Robot, hashes its configs alone)."""
+    settings = env.simulator_settings()
+    return stage_hash(sac_cfg, data_cfg, *([settings] if settings else []))
+
+
 def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOptions()):
     """SAC on every task at once, resumable from `opts.partial_dir`. Returns (actor checkpoints
     [task, n_ckpt, ...], training-episode returns [task, n_episodes])."""
@@ -44,7 +51,7 @@ def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOpti
     n_ckpt = cfg.total_steps // cfg.save_every
     sac = jax.jit(jax.vmap(init))(jax.random.split(key, n_tasks), tasks)
     checkpoints = jax.tree.map(lambda x: jnp.zeros((n_tasks, n_ckpt) + x.shape[1:], x.dtype),
-                               sac.agent.actor)
+                               sac.agent.actor_params)
     returns = jnp.zeros((n_tasks, cfg.total_steps // env.episode_len))
     # Each call runs whole episode rounds: a multiple of the checkpoints inside one round.
     per_round = checkpoint_layout(cfg, env.episode_len).per_round
@@ -277,7 +284,7 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
-    config_hash = stage_hash(sac_cfg, data_cfg)
+    config_hash = data_stage_hash(env, sac_cfg, data_cfg)
     batch = stage_batch(env, sac_cfg, data_cfg, n_tasks)
     # The rollout program of the scoring and the datasets compiles while SAC trains.
     rollout_program = compile_ahead(_episode_program(env, sac_cfg, data_cfg.rollout_actions),
@@ -342,7 +349,8 @@ def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                                          data_cfg.mixed_expert_fraction, data_cfg.seed)
     summary = dict(policies.summary)
     generator = {"sac": sac_cfg.__dict__, "data": data_cfg.__dict__,
-                 "hash": stage_hash(sac_cfg, data_cfg), "sac_seconds": summary.pop("sac_seconds")}
+                 "hash": data_stage_hash(env, sac_cfg, data_cfg),
+                 "sac_seconds": summary.pop("sac_seconds")}
     datasets = {}
     for name, traj in trajectories.items():
         arrays = {"observations": traj.observations, "actions": traj.actions,

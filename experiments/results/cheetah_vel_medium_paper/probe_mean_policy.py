@@ -6,8 +6,8 @@ MSE fit of sampled actions converges to)."""
 import os, sys, numpy as np, jax, jax.numpy as jnp
 import envs
 from metadt_jax.config import resolve
-from metadt_jax.pipeline import dataset_path, policies_file, stage_hash
-from metadt_jax.collect.build_datasets import load_dataset_policies
+from metadt_jax.pipeline import dataset_path, policies_file
+from metadt_jax.collect.build_datasets import data_stage_hash, load_dataset_policies
 from metadt_jax.collect.sac import Actor, make_policy
 from metadt_jax.collect.rollout import rollout_episodes
 C = sys.argv[1]
@@ -15,8 +15,8 @@ C = sys.argv[1]
 cfg = resolve("cheetah_vel", "paper", algo="meta_dt", mode="zero_shot",
               overrides={"data": {"rollout_actions": "stochastic"}})
 env = envs.make("cheetah_vel"); split = env.task_split()
-pol = load_dataset_policies(policies_file(os.path.dirname(dataset_path(C, cfg, "medium"))),
-                            stage_hash(cfg.sac, cfg.data), split)
+pol = load_dataset_policies(policies_file(os.path.dirname(dataset_path(C, cfg, "medium", env))),
+                            data_stage_hash(env, cfg.sac, cfg.data), split)
 actor = Actor(cfg.sac.hidden, env.act_dim)
 def mean_policy(params, obs, key):
     mean, log_std = actor.apply(params, obs)

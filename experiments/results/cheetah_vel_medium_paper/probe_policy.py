@@ -25,7 +25,7 @@ cfg = resolve("cheetah_vel", "paper", algo="meta_dt", mode="zero_shot", num_seed
               overrides={"data": {"rollout_actions": "stochastic"}})
 trained = load_trained(cfg, C)
 env, split = trained.env, trained.env.task_split()
-ds = load_dataset(dataset_path(C, cfg, "medium"), env=env, dataset_type="medium")
+ds = load_dataset(dataset_path(C, cfg, "medium", env), env=env, dataset_type="medium")
 train_ids, test_ids = trained.train_ids, trained.test_ids
 train = {k: jnp.asarray(v) for k, v in ds.tasks_view(train_ids).items()}
 wm_model = make_world_model_train(cfg.world_model, env.obs_dim).model

@@ -12,15 +12,16 @@ import numpy as np
 
 import envs
 from metadt_jax import resolve
-from metadt_jax.collect.build_datasets import load_dataset_policies, select_medium
-from metadt_jax.config import stage_hash
+from metadt_jax.collect.build_datasets import (data_stage_hash, load_dataset_policies,
+                                               select_medium)
 from metadt_jax.pipeline import dataset_path, policies_file
 
 cfg = resolve("cheetah_vel", "paper", num_seeds=5)   # the run's data: hash 91dbc5eff834
-split = envs.make("cheetah_vel").task_split()
+env = envs.make("cheetah_vel")
+split = env.task_split()
 summary = load_dataset_policies(policies_file(os.path.dirname(dataset_path(sys.argv[1], cfg,
-                                                                         "medium"))),
-                                stage_hash(cfg.sac, cfg.data), split).summary
+                                                                         "medium", env))),
+                                data_stage_hash(env, cfg.sac, cfg.data), split).summary
 scores, r_random = np.array(summary["checkpoint_scores"]), np.array(summary["random_return"])
 test = np.asarray(split.test_ids)
 original_ids, normalised = select_medium(scores, r_random, cfg.data.medium_low,

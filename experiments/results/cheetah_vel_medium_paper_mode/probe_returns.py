@@ -20,7 +20,7 @@ cache = sys.argv[1]
 # The run's config: --preset paper (mode-action data, generator hash 91dbc5eff834), 5 seeds.
 cfg = resolve("cheetah_vel", "paper", algo="meta_dt", mode="zero_shot", num_seeds=5)
 trained = load_trained(cfg, cache)
-medium = load_dataset(dataset_path(cache, cfg, "medium"), env=trained.env, dataset_type="medium")
+medium = load_dataset(dataset_path(cache, cfg, "medium", trained.env), env=trained.env, dataset_type="medium")
 returns = medium.episode_returns()                  # [task, episode]
 train_ids, test_ids = trained.train_ids, trained.test_ids
 
