@@ -3,6 +3,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import envs
@@ -11,10 +12,77 @@ from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_pol
                                                select_medium, tasks_expert_not_above_random,
                                                train_dataset_policies, train_sac)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
-from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
+from metadt_jax.collect.sac import (Actor, Buffer, TwinCritic, checkpoint_layout, make_policy,
+                                    make_sac, make_sac_agent, sample_action, stack_twin_critic,
+                                    twin_q_values)
 from metadt_jax.config import SACConfig, resolve
 from metadt_jax.errors import ConfigError, DatasetError, NonFiniteError
 from metadt_jax.resumable import LoopOptions
+
+
+def _reference_sac_update(env, cfg, actor_params, critic_params, target_params, actor_opt,
+                          critic_opt, batch, key):
+    """SAC's update written plainly on the parameter pytrees (per-leaf Adam, TwinCritic.apply),
+    the reference for the flat, stacked-critic update."""
+    actor, critic = Actor(cfg.hidden, env.act_dim), TwinCritic(cfg.hidden)
+    tx, scale = optax.adam(cfg.lr), env.action_high
+    k_next, k_pi = jax.random.split(key)
+    next_a, next_logp = sample_action(actor, actor_params, batch.next_obs, k_next, scale)
+    tq1, tq2 = critic.apply(target_params, batch.next_obs, next_a / scale)
+    target = batch.rewards + cfg.gamma * (jnp.minimum(tq1, tq2) - cfg.alpha * next_logp)
+
+    def critic_loss(p):
+        q1, q2 = critic.apply(p, batch.obs, batch.actions / scale)
+        return jnp.mean(jnp.square(q1 - target) + jnp.square(q2 - target))
+
+    updates, critic_opt = tx.update(jax.grad(critic_loss)(critic_params), critic_opt)
+    critic_params = optax.apply_updates(critic_params, updates)
+
+    def actor_loss(p):
+        a, logp = sample_action(actor, p, batch.obs, k_pi, scale)
+        q1, q2 = critic.apply(critic_params, batch.obs, a / scale)
+        return jnp.mean(cfg.alpha * logp - jnp.minimum(q1, q2))
+
+    updates, actor_opt = tx.update(jax.grad(actor_loss)(actor_params), actor_opt)
+    return (optax.apply_updates(actor_params, updates), critic_params,
+            optax.incremental_update(critic_params, target_params, cfg.tau), actor_opt,
+            critic_opt)
+
+
+def test_flat_stacked_sac_update_matches_the_pytree_reference():
+    """Five updates of the flat agent (both critics stacked, Adam on [P] vectors) against the
+    same updates on the parameter pytrees: the same actor, critics and target critic."""
+    env = envs.make("point_robot")
+    cfg = SACConfig(hidden=16, batch_size=8)
+    init_agent, update = make_sac_agent(env, cfg)
+    k_actor, k_critic, k_data = jax.random.split(jax.random.key(0), 3)
+    agent = init_agent(k_actor, k_critic)
+    actor_p = Actor(cfg.hidden, env.act_dim).init(k_actor, jnp.zeros(env.obs_dim))
+    critic_p = TwinCritic(cfg.hidden).init(k_critic, jnp.zeros(env.obs_dim),
+                                           jnp.zeros(env.act_dim))
+    tx = optax.adam(cfg.lr)
+    ref = (actor_p, critic_p, critic_p, tx.init(actor_p), tx.init(critic_p))
+    np.testing.assert_array_equal(agent.actor, agent.actor_layout.ravel(actor_p))
+    obs = jax.random.normal(k_data, (cfg.batch_size, env.obs_dim))
+    qs = twin_q_values(stack_twin_critic(critic_p), obs, jnp.ones((cfg.batch_size, 2)))
+    np.testing.assert_allclose(qs, jnp.stack(TwinCritic(cfg.hidden).apply(
+        critic_p, obs, jnp.ones((cfg.batch_size, 2)))), rtol=1e-6)
+    step, reference = jax.jit(update), jax.jit(
+        lambda ref, batch, key: _reference_sac_update(env, cfg, *ref, batch, key))
+    for i in range(5):
+        keys = jax.random.split(jax.random.fold_in(k_data, i), 4)
+        batch = Buffer(jax.random.normal(keys[0], (cfg.batch_size, env.obs_dim)),
+                       jax.random.uniform(keys[1], (cfg.batch_size, env.act_dim), minval=-1,
+                                          maxval=1),
+                       jax.random.normal(keys[2], (cfg.batch_size,)),
+                       jax.random.normal(keys[0], (cfg.batch_size, env.obs_dim)) * 0.5)
+        agent, ref = step(agent, batch, keys[3]), reference(ref, batch, keys[3])
+    np.testing.assert_allclose(agent.actor, agent.actor_layout.ravel(ref[0]), rtol=1e-5,
+                               atol=1e-6)
+    for flat, tree in ((agent.critic, ref[1]), (agent.target_critic, ref[2])):
+        np.testing.assert_allclose(flat, agent.critic_layout.ravel(stack_twin_critic(tree)),
+                                   rtol=1e-5, atol=1e-6)
+    assert not np.allclose(agent.actor, agent.actor_layout.ravel(actor_p))
 
 
 def test_select_medium_by_hand():
@@ -173,7 +241,7 @@ def test_parallel_envs_per_task_fill_the_buffer_in_lock_step():
     init, run_segments = make_sac(env, cfg)
     tasks = env.sample_tasks(jax.random.key(0), 2)
     carry = jax.vmap(init)(jax.random.split(jax.random.key(1), 2), tasks)
-    first_actor = carry.agent.actor
+    first_actor = carry.agent.actor_params
     carry, ckpts, returns = jax.jit(jax.vmap(run_segments, in_axes=(0, None)),
                                     static_argnums=1)(carry, 2)
     assert int(carry.step[0]) == 80 and returns.shape == (2, 4)

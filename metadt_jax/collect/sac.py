@@ -9,9 +9,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from envs.base import Env
 from metadt_jax.config import ROLLOUT_ACTIONS, SACConfig
+from metadt_jax.train.flat import FlatLayout, flat_layout
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -72,12 +74,48 @@ class Buffer(NamedTuple):
     next_obs: jax.Array   # [capacity, obs_dim]
 
 
-class Agent(NamedTuple):
-    actor: dict
-    critic: dict
-    target_critic: dict
+def stack_twin_critic(params) -> dict:
+    """TwinCritic's variables -> its two critics stacked layer by layer: {"layer_i": {"kernel"
+    [2, in, out], "bias" [2, out]}}, so that `twin_q_values` runs both in one batched matrix
+    product per layer (half the kernels of two separate critics)."""
+    p = params["params"]
+    return {f"layer_{j}": {name: jnp.stack([p[f"q{i}_{suffix}"][name] for i in range(2)])
+                           for name in ("kernel", "bias")}
+            for j, suffix in enumerate(("0", "1", "out"))}
+
+
+def twin_q_values(stacked: dict, obs, action) -> jax.Array:
+    """Both critics' Q(s, a) from `stack_twin_critic` parameters: obs [..., obs_dim], action
+    [..., act_dim] -> [2, ...]: TwinCritic.apply's two outputs, stacked."""
+    x = jnp.broadcast_to(jnp.concatenate([obs, action], -1), (2,) + obs.shape[:-1] +
+                         (obs.shape[-1] + action.shape[-1],))
+    n_layers = len(stacked)
+    for j in range(n_layers):
+        layer = stacked[f"layer_{j}"]
+        bias = layer["bias"].reshape((2,) + (1,) * (x.ndim - 2) + layer["bias"].shape[-1:])
+        x = jnp.einsum("c...i,cio->c...o", x, layer["kernel"]) + bias
+        x = nn.relu(x) if j < n_layers - 1 else x
+    return x[..., 0]
+
+
+class Agent(struct.PyTreeNode):
+    """One task's SAC state. The actor and both critics are flat [P] vectors (train/flat.py),
+    so that each Adam step and the target update are one element-wise fusion, not one or
+    more kernels per parameter array. XLA:CPU compiles the update of 50 Cheetah-Vel agents to
+    124 fusions and 30 matrix products this way, against 201 and 45 with parameter pytrees and
+    two separate critics."""
+    actor: jax.Array            # [P_actor] the Actor's variables, flat
+    critic: jax.Array           # [P_critic] stack_twin_critic(TwinCritic variables), flat
+    target_critic: jax.Array    # [P_critic]
     actor_opt: optax.OptState
     critic_opt: optax.OptState
+    actor_layout: FlatLayout = struct.field(pytree_node=False)
+    critic_layout: FlatLayout = struct.field(pytree_node=False)
+
+    @property
+    def actor_params(self):
+        """The actor's variables as Actor.apply takes them (leading axes kept)."""
+        return self.actor_layout.unravel(self.actor)
 
 
 class CheckpointLayout(NamedTuple):
@@ -102,6 +140,58 @@ def checkpoint_layout(cfg: SACConfig, horizon: int) -> CheckpointLayout:
                      f"{cfg.save_every}")
 
 
+def make_sac_agent(env: Env, cfg: SACConfig):
+    """(init_agent(k_actor, k_critic) -> Agent, update(agent, batch, key) -> Agent): one
+    task's SAC agent and its gradient update on a replay batch (Buffer of [batch, ...])."""
+    actor, critic = Actor(cfg.hidden, env.act_dim), TwinCritic(cfg.hidden)
+    actor_tx, critic_tx = optax.adam(cfg.lr), optax.adam(cfg.lr)
+    scale = env.action_high
+
+    def init_agent(k_actor, k_critic) -> Agent:
+        dummy_obs, dummy_act = jnp.zeros(env.obs_dim), jnp.zeros(env.act_dim)
+        actor_params = actor.init(k_actor, dummy_obs)
+        critic_params = stack_twin_critic(critic.init(k_critic, dummy_obs, dummy_act))
+        actor_layout, critic_layout = flat_layout(actor_params), flat_layout(critic_params)
+        actor_flat, critic_flat = actor_layout.ravel(actor_params), critic_layout.ravel(
+            critic_params)
+        return Agent(actor_flat, critic_flat, critic_flat, actor_tx.init(actor_flat),
+                     critic_tx.init(critic_flat), actor_layout, critic_layout)
+
+    def update(agent: Agent, batch: Buffer, key):
+        k_next, k_pi = jax.random.split(key)
+        actor_params = agent.actor_params
+        q_values = lambda flat, obs, a: twin_q_values(agent.critic_layout.unravel(flat), obs,
+                                                      a / scale)   # [2, batch]
+        # Critic: y = r + gamma (min Q'(s', a') - alpha log pi(a'|s')); fixed horizons never
+        # terminate, so the target always bootstraps.
+        next_a, next_logp = sample_action(actor, actor_params, batch.next_obs, k_next, scale)
+        target_q = q_values(agent.target_critic, batch.next_obs, next_a).min(0)
+        target = jax.lax.stop_gradient(batch.rewards +
+                                       cfg.gamma * (target_q - cfg.alpha * next_logp))
+
+        def critic_loss(flat):
+            q = q_values(flat, batch.obs, batch.actions)
+            return jnp.mean(jnp.sum(jnp.square(q - target), 0))
+
+        c_grads = jax.grad(critic_loss)(agent.critic)
+        c_updates, critic_opt = critic_tx.update(c_grads, agent.critic_opt)
+        critic_params = optax.apply_updates(agent.critic, c_updates)
+
+        def actor_loss(flat):
+            a, logp = sample_action(actor, agent.actor_layout.unravel(flat), batch.obs, k_pi,
+                                    scale)
+            return jnp.mean(cfg.alpha * logp - q_values(critic_params, batch.obs, a).min(0))
+
+        a_grads = jax.grad(actor_loss)(agent.actor)
+        a_updates, actor_opt = actor_tx.update(a_grads, agent.actor_opt)
+        target_critic = optax.incremental_update(critic_params, agent.target_critic, cfg.tau)
+        return agent.replace(actor=optax.apply_updates(agent.actor, a_updates),
+                             critic=critic_params, target_critic=target_critic,
+                             actor_opt=actor_opt, critic_opt=critic_opt)
+
+    return init_agent, update
+
+
 def make_sac(env: Env, cfg: SACConfig):
     """(init(key, task) -> carry, run_segments(carry, n) -> (carry, actor checkpoints, returns)),
     pure functions of one task; vmap both over tasks. `n` must be a multiple of
@@ -113,38 +203,9 @@ def make_sac(env: Env, cfg: SACConfig):
     updates_per_iteration = 1 is the paper's one-env, one-update-per-step SAC; on MJX, where a
     sequential step costs milliseconds whatever the batch, many envs per task and fewer
     updates per env step reach the same return in far fewer sequential steps."""
-    actor, critic = Actor(cfg.hidden, env.act_dim), TwinCritic(cfg.hidden)
-    actor_tx, critic_tx = optax.adam(cfg.lr), optax.adam(cfg.lr)
+    actor = Actor(cfg.hidden, env.act_dim)
     scale = env.action_high
-
-    def update(agent: Agent, batch: Buffer, key):
-        k_next, k_pi = jax.random.split(key)
-        # Critic: y = r + gamma (min Q'(s', a') - alpha log pi(a'|s')); fixed horizons never
-        # terminate, so the target always bootstraps.
-        next_a, next_logp = sample_action(actor, agent.actor, batch.next_obs, k_next, scale)
-        tq1, tq2 = critic.apply(agent.target_critic, batch.next_obs, next_a / scale)
-        target = batch.rewards + cfg.gamma * (jnp.minimum(tq1, tq2) - cfg.alpha * next_logp)
-        target = jax.lax.stop_gradient(target)
-
-        def critic_loss(p):
-            q1, q2 = critic.apply(p, batch.obs, batch.actions / scale)
-            return jnp.mean(jnp.square(q1 - target) + jnp.square(q2 - target))
-
-        c_grads = jax.grad(critic_loss)(agent.critic)
-        c_updates, critic_opt = critic_tx.update(c_grads, agent.critic_opt)
-        critic_params = optax.apply_updates(agent.critic, c_updates)
-
-        def actor_loss(p):
-            a, logp = sample_action(actor, p, batch.obs, k_pi, scale)
-            q1, q2 = critic.apply(critic_params, batch.obs, a / scale)
-            return jnp.mean(cfg.alpha * logp - jnp.minimum(q1, q2))
-
-        a_grads = jax.grad(actor_loss)(agent.actor)
-        a_updates, actor_opt = actor_tx.update(a_grads, agent.actor_opt)
-        target_critic = optax.incremental_update(critic_params, agent.target_critic, cfg.tau)
-        return Agent(optax.apply_updates(agent.actor, a_updates), critic_params, target_critic,
-                     actor_opt, critic_opt)
-
+    init_agent, update = make_sac_agent(env, cfg)
     n_envs, n_updates, horizon = cfg.envs_per_task, cfg.updates_per_iteration, env.episode_len
     layout = checkpoint_layout(cfg, horizon)
 
@@ -157,11 +218,7 @@ def make_sac(env: Env, cfg: SACConfig):
 
     def init(key, task) -> Carry:
         k_actor, k_critic, k_run = jax.random.split(key, 3)
-        dummy_obs, dummy_act = jnp.zeros(env.obs_dim), jnp.zeros(env.act_dim)
-        actor_params = actor.init(k_actor, dummy_obs)
-        critic_params = critic.init(k_critic, dummy_obs, dummy_act)
-        agent = Agent(actor_params, critic_params, critic_params, actor_tx.init(actor_params),
-                      critic_tx.init(critic_params))
+        agent = init_agent(k_actor, k_critic)
         n = cfg.total_steps
         buffer = Buffer(jnp.zeros((n, env.obs_dim)), jnp.zeros((n, env.act_dim)), jnp.zeros(n),
                         jnp.zeros((n, env.obs_dim)))
@@ -172,7 +229,7 @@ def make_sac(env: Env, cfg: SACConfig):
         carry, states = inner
         agent, buffer, task, step, key = carry
         key, k_act, k_rand, k_batch, k_update = jax.random.split(key, 5)
-        policy_actions, _ = sample_action(actor, agent.actor, states.obs, k_act, scale)
+        policy_actions, _ = sample_action(actor, agent.actor_params, states.obs, k_act, scale)
         random_actions = jax.vmap(env.random_action)(jax.random.split(k_rand, n_envs))
         actions = jnp.where(step < cfg.warmup_steps, random_actions, policy_actions)
         next_states = jax.vmap(env.step)(states, actions)
@@ -204,7 +261,7 @@ def make_sac(env: Env, cfg: SACConfig):
 
         def chunk(inner, _):
             inner, rewards = jax.lax.scan(iteration, inner, None, horizon // layout.per_round)
-            return inner, (inner[0].agent.actor, rewards.sum(0))
+            return inner, (inner[0].agent.actor_params, rewards.sum(0))
 
         (carry, _), (actors, rewards) = jax.lax.scan(
             chunk, (carry._replace(key=key), states), None, layout.per_round)
@@ -218,7 +275,7 @@ def make_sac(env: Env, cfg: SACConfig):
             def segment(carry, _):
                 carry, (_, returns) = jax.lax.scan(episode_round, carry, None,
                                                    layout.rounds_per_checkpoint)
-                return carry, (carry.agent.actor, returns.reshape(-1))
+                return carry, (carry.agent.actor_params, returns.reshape(-1))
 
             carry, (checkpoints, returns) = jax.lax.scan(segment, carry, None, n_checkpoints)
         else:
