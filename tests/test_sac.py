@@ -66,7 +66,7 @@ def test_flat_stacked_sac_update_matches_the_pytree_reference():
     obs = jax.random.normal(k_data, (cfg.batch_size, env.obs_dim))
     qs = twin_q_values(stack_twin_critic(critic_p), obs, jnp.ones((cfg.batch_size, 2)))
     np.testing.assert_allclose(qs, jnp.stack(TwinCritic(cfg.hidden).apply(
-        critic_p, obs, jnp.ones((cfg.batch_size, 2)))), rtol=1e-6)
+        critic_p, obs, jnp.ones((cfg.batch_size, 2)))), rtol=1e-6, atol=1e-7)
     step, reference = jax.jit(update), jax.jit(
         lambda ref, batch, key: _reference_sac_update(env, cfg, *ref, batch, key))
     for i in range(5):

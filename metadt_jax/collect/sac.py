@@ -87,13 +87,14 @@ def stack_twin_critic(params) -> dict:
 def twin_q_values(stacked: dict, obs, action) -> jax.Array:
     """Both critics' Q(s, a) from `stack_twin_critic` parameters: obs [..., obs_dim], action
     [..., act_dim] -> [2, ...]: TwinCritic.apply's two outputs, stacked."""
-    x = jnp.broadcast_to(jnp.concatenate([obs, action], -1), (2,) + obs.shape[:-1] +
-                         (obs.shape[-1] + action.shape[-1],))
+    x = jnp.concatenate([obs, action], -1)                            # [..., in], shared
     n_layers = len(stacked)
     for j in range(n_layers):
         layer = stacked[f"layer_{j}"]
-        bias = layer["bias"].reshape((2,) + (1,) * (x.ndim - 2) + layer["bias"].shape[-1:])
-        x = jnp.einsum("c...i,cio->c...o", x, layer["kernel"]) + bias
+        # The first layer reads the shared input (no copy per critic); later ones [2, ..., h].
+        spec = "...i,cio->c...o" if j == 0 else "c...i,cio->c...o"
+        x = jnp.einsum(spec, x, layer["kernel"])                     # [2, ..., out]
+        x = x + layer["bias"].reshape((2,) + (1,) * (x.ndim - 2) + (-1,))
         x = nn.relu(x) if j < n_layers - 1 else x
     return x[..., 0]
 
@@ -102,8 +103,9 @@ class Agent(struct.PyTreeNode):
     """One task's SAC state. The actor and both critics are flat [P] vectors (train/flat.py),
     so that each Adam step and the target update are one element-wise fusion, not one or
     more kernels per parameter array. XLA:CPU compiles the update of 50 Cheetah-Vel agents to
-    124 fusions and 30 matrix products this way, against 201 and 45 with parameter pytrees and
-    two separate critics."""
+    110 fusions (in its entry computation) and 30 matrix products this way, against 189 and 45
+    for the same update on parameter pytrees with two separate critics (tests/test_sac.py's
+    reference)."""
     actor: jax.Array            # [P_actor] the Actor's variables, flat
     critic: jax.Array           # [P_critic] stack_twin_critic(TwinCritic variables), flat
     target_critic: jax.Array    # [P_critic]
