@@ -1,4 +1,5 @@
 """The CLI end to end on the smoke preset, stage reuse, and one clear error line for bad input."""
+import glob
 import json
 import os
 import shutil
@@ -21,9 +22,22 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POINT_ROBOT = envs.make("point_robot")
 
 
-def _cli(*args, cwd=None):
+def _cli(*args, cwd=None, programs=None):
+    """experiments.run in a new process; `programs`: the compiled-program folder it loads and
+    adds to (JAX_COMPILATION_CACHE_DIR) instead of CACHE/xla."""
     return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=cwd or ROOT,
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=900, env=_env(programs))
+
+
+def _env(programs=None):
+    """The environment of a run in a new process. JAX keys a persistent-cache entry by the
+    folder's absolute path too (its GPU autotuning folder lies inside it and is a compile
+    option), so runs share programs by naming one folder, never by copying it."""
+    env = dict(os.environ)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if programs:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(programs)
+    return env
 
 
 @pytest.fixture(scope="module")
@@ -83,12 +97,12 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
 
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
-    in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are
-    copied from the first run's cache (they are code, not results)."""
+    in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are the
+    first run's, loaded from its cache (they are code, not results)."""
     _, cache, out, _ = smoke_run
-    _copy_cache(cache, tmp_path / "cache", "xla")
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
-                "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"))
+                "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"),
+                programs=os.path.join(cache, "xla"))
     assert proc.returncode == 0, proc.stderr[-2000:]
     a = json.load(open(os.path.join(out, "results.json")))
     b = json.load(open(tmp_path / "again" / "results.json"))
@@ -396,19 +410,28 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     args = ["--env", "point_robot", "--preset", "smoke", "--quiet", "--checkpoint-every", "0",
             "--set", "meta_dt.steps=1500"]
 
-    def fresh_cache(name, programs_of):
-        """Datasets reused, models trained anew; the compiled programs of `programs_of`'s
-        cache are copied in so that each of the five runs does not compile them again."""
-        _copy_cache(cache, tmp_path / name, "datasets")
-        return str(_copy_cache(programs_of, tmp_path / name, "xla"))
+    programs = os.path.join(cache, "xla")   # all five runs load (and add to) one folder
 
-    cache1 = fresh_cache("c1", cache)
-    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1)
+    def fresh_cache(name, world_model_of=None):
+        """Datasets reused, transformers trained anew; so is the world model, unless the
+        finished one of `world_model_of`'s cache (the stage before the one killed here) is
+        copied in, so that only the reference run trains one."""
+        _copy_cache(cache, tmp_path / name, "datasets")
+        if world_model_of:
+            for src in glob.glob(os.path.join(world_model_of, "models", "*", "world_model-*")):
+                shutil.copytree(src, tmp_path / name / os.path.relpath(src, world_model_of))
+        return str(tmp_path / name)
+
+    cache1 = fresh_cache("c1")
+    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1,
+                     programs=programs)
     assert reference.returncode == 0, reference.stderr[-2000:]
-    cache2 = fresh_cache("c2", cache1)
+    assert glob.glob(os.path.join(cache1, "models", "*", "world_model-*"))
+    cache2 = fresh_cache("c2", world_model_of=cache1)
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args, "--out",
                              str(tmp_path / "resumed"), "--cache", cache2], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=_env(programs))
     deadline = time.time() + 600
     done_at_kill = None
     while time.time() < deadline and done_at_kill is None:
@@ -423,7 +446,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (tmp_path / "resumed" / "results.json").exists()
-    resumed = _cli(*args, "--out", str(tmp_path / "resumed"), "--cache", cache2)
+    resumed = _cli(*args, "--out", str(tmp_path / "resumed"), "--cache", cache2,
+                   programs=programs)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert 0 < done_at_kill < 1500
     a = json.load(open(tmp_path / "ref" / "results.json"))
@@ -437,10 +461,11 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     # continues from there to the same numbers.
     no_saves = [x if x != "0" else "100000" for x in args]
     no_saves.remove("--quiet")
-    cache3 = fresh_cache("c3", cache1)
+    cache3 = fresh_cache("c3", world_model_of=cache1)
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *no_saves, "--out",
                              str(tmp_path / "termed"), "--cache", cache3], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_env(programs))
     for line in proc.stderr:                     # progress lines of the stages
         if line.startswith("[meta_dt] 1"):       # 1xx/1500 steps: training is under way
             proc.send_signal(signal.SIGTERM)
@@ -452,7 +477,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     done_at_term = int(err[-1].split("stopped by SIGTERM at ")[1].split("/")[0])
     assert 0 < done_at_term < 1500
     assert not (tmp_path / "termed" / "results.json").exists()
-    resumed = _cli(*no_saves, "--out", str(tmp_path / "termed"), "--cache", cache3)
+    resumed = _cli(*no_saves, "--out", str(tmp_path / "termed"), "--cache", cache3,
+                   programs=programs)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert f"resuming at {done_at_term}/1500" in resumed.stderr
     c = json.load(open(tmp_path / "termed" / "results.json"))
@@ -472,7 +498,7 @@ def test_nan_loss_stops_with_stage_and_step(capsys, tmp_path, smoke_run):
 
 
 def _copy_cache(cache, dst, part):
-    """CACHE/part copied to dst/part (datasets: data reused; xla: compiled programs reused)."""
+    """CACHE/part copied to dst/part (datasets: the data reused)."""
     shutil.copytree(os.path.join(cache, part), dst / part)
     return dst
 

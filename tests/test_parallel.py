@@ -36,20 +36,23 @@ def curves(n_devices):
     out, hlo = {}, {}
     wm = make_world_model_train(cfg.world_model, 2, dp.constrain)
     state = dp.replicate(jax.vmap(wm.init, in_axes=(0, None))(keys, data))
-    run = jax.jit(jax.vmap(wm.run, in_axes=(0, None, None)), static_argnums=2)
-    hlo["wm"] = run.lower(state, dp.replicate(data), 2).compile().as_text()
+    # One compile per program: the compiled object gives the HLO and runs the steps.
+    run = jax.jit(jax.vmap(wm.run, in_axes=(0, None, None)), static_argnums=2).lower(
+        state, dp.replicate(data), 2).compile()
+    hlo["wm"] = run.as_text()
     losses = []
     for _ in range(5):
-        state, loss = run(state, dp.replicate(data), 2)
+        state, loss = run(state, dp.replicate(data))
         losses.append(np.asarray(loss).tolist())
     out["wm"] = losses
     _, init, run_dt = make_meta_dt_train(m, 2, 2, 16, 20, dp.constrain)
     state = dp.replicate(jax.vmap(init)(keys))
-    run_dt = jax.jit(jax.vmap(run_dt, in_axes=(0, None, None)), static_argnums=2)
-    hlo["dt"] = run_dt.lower(state, dp.replicate(dt_data), 2).compile().as_text()
+    run_dt = jax.jit(jax.vmap(run_dt, in_axes=(0, None, None)), static_argnums=2).lower(
+        state, dp.replicate(dt_data), 2).compile()
+    hlo["dt"] = run_dt.as_text()
     losses = []
     for _ in range(5):
-        state, loss = run_dt(state, dp.replicate(dt_data), 2)
+        state, loss = run_dt(state, dp.replicate(dt_data))
         losses.append(np.asarray(loss).tolist())
     out["dt"] = losses
     out["all_reduce"] = {k: ("all-reduce" in v) for k, v in hlo.items()}
