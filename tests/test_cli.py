@@ -6,8 +6,10 @@ import shutil
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
+from jax.experimental.compilation_cache import compilation_cache
 
 import envs
 from experiments.run import main
@@ -47,7 +49,17 @@ def smoke_run(tmp_path_factory):
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--out", out, "--cache", cache,
                 "--num-seeds", "2")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return root, cache, out, proc
+    # The runs of this process load and add to the smoke run's programs too (JAX opened its
+    # cache at this process's first compile: reopen it there).
+    programs = os.path.join(cache, "xla")
+    previous = jax.config.jax_compilation_cache_dir
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAX_COMPILATION_CACHE_DIR", programs)
+        jax.config.update("jax_compilation_cache_dir", programs)
+        compilation_cache.reset_cache()
+        yield root, cache, out, proc
+    jax.config.update("jax_compilation_cache_dir", previous)
+    compilation_cache.reset_cache()
 
 
 def test_smoke_pipeline_writes_results(smoke_run):
@@ -76,7 +88,6 @@ def test_smoke_pipeline_writes_results(smoke_run):
 def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
     """load_trained: the run's own agent, whose evaluation on the run's task list with its
     keys gives the returns of its results.json; a cache without the models says so."""
-    import jax
     from metadt_jax import load_trained
     from metadt_jax.errors import ConfigError
     _, cache, out, _ = smoke_run
