@@ -1,0 +1,29 @@
+"""One persistent XLA cache for the whole test session, shared by both xdist workers and by the
+CLI runs the tests start in new processes (they inherit JAX_COMPILATION_CACHE_DIR).
+
+Many test files build the same small programs (the Point-Robot smoke SAC, world model and
+transformer, the MJX envs' steps) in separate processes; each compiles once per session
+instead of once per file. Set here, before any test module imports jax, since JAX reads the
+variable when it is imported. A folder you set yourself is kept; the session's own folder is
+removed when the session ends."""
+import os
+import shutil
+import tempfile
+
+_OWN_CACHE_VAR = "METADT_JAX_TEST_XLA_CACHE"
+
+
+def _session_cache_dir() -> str:
+    # xdist gives the controller and its workers one run id; a plain run has none.
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+    return os.path.join(tempfile.gettempdir(), f"metadt-jax-test-xla-{run_id}")
+
+
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_OWN_CACHE_VAR] = _session_cache_dir()
+
+
+def pytest_sessionfinish(session):
+    # The controller (or a plain run) removes the folder once every worker is done.
+    if not hasattr(session.config, "workerinput") and os.environ.get(_OWN_CACHE_VAR):
+        shutil.rmtree(os.environ[_OWN_CACHE_VAR], ignore_errors=True)
