@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from metadt_jax.config import MetaDTConfig
-from metadt_jax.models.transformer import (MetaDecisionTransformer, Segment, attention_mask,
-                                          interleave)
+from metadt_jax.models.transformer import (Dropout, MetaDecisionTransformer, Segment,
+                                          attention_mask, interleave)
 from metadt_jax.train.meta_dt import dummy_inputs, masked_action_mse
 
 OBS, ACT, LATENT, T = 3, 2, 4, 20
@@ -36,6 +36,35 @@ def test_interleave_order():
     z, r, s, a = (jnp.full((3, 1), v) + jnp.arange(3)[:, None] * 10 for v in (1, 2, 3, 4))
     out = interleave(z, r, s, a)[:, 0]
     np.testing.assert_array_equal(out, [1, 2, 3, 4, 11, 12, 13, 14, 21, 22, 23, 24])
+
+
+def test_dropout_mask_by_hand(monkeypatch):
+    """Element j of n takes the low 16 bits of word j when j < ceil(n/2), else the high 16 bits
+    of word j - ceil(n/2); it is dropped when they are below t = round(0.1 * 2^16) = 6554."""
+    lo, hi = np.array([0, 6553, 6554], np.uint32), np.array([65535, 6555, 7], np.uint32)
+    monkeypatch.setattr(jax.random, "bits", lambda key, shape, dtype: jnp.asarray(
+        (hi << 16) | lo, dtype))
+    x = jnp.arange(1.0, 6.0)
+    out = Dropout(0.1).apply({}, x, False, rngs={"dropout": jax.random.key(0)})
+    scale = 2 ** 16 / (2 ** 16 - 6554)
+    np.testing.assert_allclose(out, [0, 0, 3 * scale, 4 * scale, 5 * scale], rtol=1e-6)
+
+
+def test_dropout_rate_scale_and_keys():
+    x = jnp.arange(1.0, 1 + 7 * 3001).reshape(7, 3001)         # an odd number of elements
+    drop = lambda key, rate=0.1, deterministic=False: Dropout(rate).apply(
+        {}, x, deterministic, rngs={"dropout": key})
+    out = np.asarray(drop(jax.random.key(3)))
+    kept = out != 0
+    # Kept elements are x / keep probability exactly; the drop rate is 6554 / 2^16.
+    np.testing.assert_allclose(out[kept], np.asarray(x)[kept] * 2 ** 16 / (2 ** 16 - 6554),
+                               rtol=1e-6)
+    p = 6554 / 2 ** 16
+    assert abs((1 - kept.mean()) - p) < 5 * np.sqrt(p * (1 - p) / x.size)
+    np.testing.assert_array_equal(out, drop(jax.random.key(3)))          # same key, same mask
+    assert (kept != (np.asarray(drop(jax.random.key(4))) != 0)).mean() > 0.1
+    np.testing.assert_array_equal(drop(jax.random.key(3), deterministic=True), x)
+    np.testing.assert_array_equal(drop(jax.random.key(3), rate=0.0), x)
 
 
 def test_attention_mask_by_hand():

@@ -54,6 +54,27 @@ def compute_dtype(cfg: MetaDTConfig):
     return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else jnp.float32
 
 
+class Dropout(nn.Module):
+    """Inverted dropout that takes two elements' random bits from each 32-bit random word.
+
+    flax's Dropout draws a 32-bit uniform per element, and JAX's default threefry
+    (partitionable) spends one hash per element whatever width is drawn: here one hash gives
+    two elements 16 bits each. An element is dropped when its 16 bits are below
+    t = round(rate * 2^16), and the kept ones are scaled by 2^16 / (2^16 - t), so the output's
+    expectation is the input exactly; the drop rate is t / 2^16 (0.1 -> 0.1000061)."""
+    rate: float
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        if deterministic or self.rate == 0:
+            return x
+        threshold = min(round(self.rate * 2 ** 16), 2 ** 16 - 1)
+        words = jax.random.bits(self.make_rng("dropout"), ((x.size + 1) // 2,), jnp.uint32)
+        bits16 = jnp.concatenate([words & 0xFFFF, words >> 16])[:x.size].reshape(x.shape)
+        scale = 2 ** 16 / (2 ** 16 - threshold)
+        return jnp.where(bits16 >= threshold, x * scale, 0).astype(x.dtype)
+
+
 class SelfAttention(nn.Module):
     d_model: int
     n_heads: int
@@ -72,9 +93,9 @@ class SelfAttention(nn.Module):
         q, mask = q[rows], mask[rows]                                # [r, h, hd], [r, n]
         logits = jnp.einsum("qhd,khd->hqk", q, k).astype(jnp.float32) / jnp.sqrt(hd)
         logits = jnp.where(mask[None], logits, _MASKED)              # softmax in float32
-        weights = nn.Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)
+        weights = Dropout(self.dropout)(jax.nn.softmax(logits, -1), deterministic)
         out = jnp.einsum("hqk,khd->qhd", weights.astype(self.dtype), v).reshape(-1, d)
-        return nn.Dropout(self.dropout)(nn.Dense(d, dtype=self.dtype, name="proj")(out),
+        return Dropout(self.dropout)(nn.Dense(d, dtype=self.dtype, name="proj")(out),
                                         deterministic)
 
 
@@ -91,7 +112,7 @@ class Block(nn.Module):
         h = nn.relu(nn.Dense(c.mlp_dim, dtype=dtype, name="mlp_in")(
             nn.LayerNorm(name="ln_mlp")(x)))
         # The residual stream stays float32.
-        return x + nn.Dropout(c.dropout)(nn.Dense(c.d_model, dtype=dtype, name="mlp_out")(h),
+        return x + Dropout(c.dropout)(nn.Dense(c.d_model, dtype=dtype, name="mlp_out")(h),
                                          deterministic).astype(jnp.float32)
 
 
@@ -138,7 +159,7 @@ class MetaDecisionTransformer(nn.Module):
             n_prompt_tokens = ptokens.shape[0]
             tokens = jnp.concatenate([ptokens, tokens], 0)
             key_mask = jnp.concatenate([jnp.repeat(prompt.mask * prompt_on, 3), key_mask])
-        x = nn.Dropout(c.dropout)(nn.LayerNorm(name="ln_embed")(tokens), deterministic)
+        x = Dropout(c.dropout)(nn.LayerNorm(name="ln_embed")(tokens), deterministic)
         mask = attention_mask(key_mask)
         # Actions are read from the K state tokens alone, so the last block computes its
         # queries, residual and MLP at those tokens only (keys and values at all of them): the
