@@ -74,9 +74,8 @@ def use_compilation_cache(cache: str) -> None:
     next cell of a sweep on the same machine) loads them instead of compiling. For the entry
     points; on a 2-core CPU the Point-Robot smoke run with a new seed (datasets cached) takes
     22.0 s without the programs and 10.7 s with them, and one MJX step alone compiles for
-    26-68 s there. The entries are keyed by the
-    folder's absolute path as well (JAX makes its autotuning subfolder a compile option): a
-    copied or moved folder misses."""
+    26-68 s there. The entries are keyed by the folder's absolute path as well (JAX makes its
+    autotuning subfolder a compile option): a copied or moved folder misses."""
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.abspath(cache), "xla"))
 
