@@ -153,8 +153,11 @@ def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: 
     report = dataset_report(cfg, envs.make(cfg.env), cache, progress, checkpoint_every,
                             os.path.join(out, "logs"))
     write_json(os.path.join(out, "datasets.json"), report)
-    means = ", ".join(f"{kind} {d['return_mean']:.2f}" for kind, d in report["datasets"].items())
+    means = ", ".join(f"{kind} {d['return_mean']:.2f}" + (
+        f" ({d['normalised_mean']:.2f} normalised)" if d.get("normalised_mean") is not None
+        else "") for kind, d in report["datasets"].items())
     print(f"{cfg.env} datasets ({report['seconds']:.1f} s): mean episode return {means}; "
+          f"Medium: {report['medium_rule']}; "
           f"SAC did not learn {len(report['sac_unlearned_task_ids'])} of "
           f"{len(report['datasets']['medium']['return_per_task'])} tasks; "
           f"report in {os.path.join(out, 'datasets.json')}")

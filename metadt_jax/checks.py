@@ -25,14 +25,31 @@ _FIELD_TYPES = {
     "float": ("a finite number", lambda v: isinstance(v, (int, float))
               and not isinstance(v, bool) and math.isfinite(v)),
     "str": ("a string", lambda v: isinstance(v, str)),
+    "Tuple[int, ...]": ("a list of integers", lambda v: isinstance(v, tuple) and all(
+        isinstance(x, int) and not isinstance(x, bool) for x in v)),
 }
+
+
+def as_field_value(field: dataclasses.Field, value: Any) -> Any:
+    """A `--set` or preset value in the form its field holds: a list (JSON has no tuples) or a
+    single integer becomes the tuple of a `Tuple[int, ...]` field; other values are kept."""
+    if _type_name(field) == "Tuple[int, ...]":
+        if isinstance(value, list):
+            return tuple(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return (value,)
+    return value
+
+
+def _type_name(field: dataclasses.Field) -> str:
+    return field.type if isinstance(field.type, str) else field.type.__name__
 
 
 def check_field_types(stage_name: str, stage: Any) -> None:
     """Every field of the frozen config `stage` holds a value of its annotated type (a `--set`
     value is JSON: 8.0, "no" or null must not reach the range checks or the models)."""
     for field in dataclasses.fields(stage):
-        kind = field.type if isinstance(field.type, str) else field.type.__name__
+        kind = _type_name(field)
         if kind not in _FIELD_TYPES:
             raise TypeError(f"{stage_name}.{field.name}: no check for field type {kind!r}")
         accepted, holds = _FIELD_TYPES[kind]

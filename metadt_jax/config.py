@@ -10,13 +10,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 from envs.registry import Registry, UnknownNameError
 from metadt_jax.baselines.config import (CORROConfig, CSROConfig, TDConfig, TD_ALGOS,
                                          baseline_presets, resolve_stages, validate_stages)
-from metadt_jax.checks import (check, check_choice, check_field_types, check_positive,
-                               check_positive_ints)
+from metadt_jax.checks import (as_field_value, check, check_choice, check_field_types,
+                               check_positive, check_positive_ints)
 from metadt_jax.errors import ConfigError
 from metadt_jax.presets import preset_stage_fields
 
@@ -52,14 +52,16 @@ HASH_OMITS_DEFAULT = "hash_omits_default"
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
     episodes_per_task: int = 100
-    medium_low: float = 1 / 3      # medium: normalised return in [medium_low, medium_high]
+    # The Medium rule. With `medium_checkpoint_steps` empty: per task, the checkpoint whose
+    # normalised return (R - R_random) / (R_expert - R_random) is nearest the middle of
+    # [medium_low, medium_high], in range first (the paper's "one-third to one-half score of an
+    # expert policy", App. B; low = high asks for that one normalised score). Otherwise the
+    # checkpoint at these env steps: one step for every task, or one per task (task ids
+    # 0..n-1), as the original's get_datasets.py fixes them per env (the paper presets).
+    medium_low: float = 1 / 3
     medium_high: float = 1 / 2
-    # 0: per task, the checkpoint whose normalised return (R - R_random) / (R_expert - R_random)
-    # is nearest the middle of [medium_low, medium_high] (the paper's "one-third to one-half
-    # score of an expert policy", App. B). N > 0: every task's checkpoint at N env steps, the
-    # original code's rule (its get_datasets.py: 60000 on Cheetah-Vel).
-    medium_checkpoint_step: int = dataclasses.field(default=0,
-                                                    metadata={HASH_OMITS_DEFAULT: True})
+    medium_checkpoint_steps: Tuple[int, ...] = dataclasses.field(
+        default=(), metadata={HASH_OMITS_DEFAULT: True})
     mixed_expert_fraction: float = 0.3
     # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
     # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
@@ -178,11 +180,25 @@ class RunConfig:
         return identity(saved) == identity(json.loads(json.dumps(self.to_dict())))
 
 
+# Fields a stage no longer has, with the value at which a config saved with them meant what
+# today's defaults mean (data.medium_checkpoint_step = 0, the normalised rule, became
+# data.medium_checkpoint_steps = []): such a saved config is the same config.
+_RETIRED_DEFAULTS = {"DatasetConfig": {"medium_checkpoint_step": 0}}
+
+
 def _without_omitted_defaults(stage, values: Dict[str, Any]) -> Dict[str, Any]:
-    """A stage's `values` by field name without its HASH_OMITS_DEFAULT fields at their default."""
+    """A stage's `values` by field name without its HASH_OMITS_DEFAULT fields at their default
+    (and without retired fields at their old default)."""
     omitted = {f.name: f.default for f in dataclasses.fields(stage)
                if f.metadata.get(HASH_OMITS_DEFAULT)}
-    return {k: v for k, v in values.items() if not (k in omitted and v == omitted[k])}
+    omitted.update(_RETIRED_DEFAULTS.get(type(stage).__name__, {}))
+    return {k: v for k, v in values.items()
+            if not (k in omitted and _json_equal(v, omitted[k]))}
+
+
+def _json_equal(a: Any, b: Any) -> bool:
+    """Equal as JSON values (a tuple default and the list it is read back as are equal)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
 BASELINE_STAGES = ("td", "corro", "csro")
@@ -275,11 +291,52 @@ _SMOKE_LEARNERS = {
 }
 
 
+# The original's Medium checkpoints, in env steps (NJU-RL/Meta-DT d568100, get_datasets.py):
+# the checkpoint of every task, or of each task id in turn, its data were rolled out of. The
+# paper presets take these, not the paper's 1/3-1/2 rule: the paper's figures were made on
+# such data. Our SAC makes one update per env step as the original's does, so a step count
+# names the same training budget; measured on Cheetah-Vel (README, deviations): the 60k
+# checkpoints score 0.70 on the random-to-expert scale of our runs (the 1/3-1/2 rule: 0.43),
+# and Meta-DT trained on them reaches the paper's figure. `datasets-only` reports the
+# normalised score the rule gives on every env; `--set data.medium_checkpoint_steps=[]` is the
+# paper's rule, and a new rule re-rolls the datasets from the kept SAC checkpoints.
+ORIGINAL_MEDIUM_STEPS = {
+    "cheetah_vel": (60000,),                          # :95, every task
+    # :97, by direction (our tasks alternate +1, -1 as the original's do). That line loads the
+    # Cheetah-Vel config (:48), so the released Cheetah-Dir data were not made by it verbatim.
+    "cheetah_dir": (80000, 40000, 80000, 40000),
+    "ant_dir": (                                      # :99-105, per task id
+        120000, 130000, 110000, 130000, 160000, 140000, 140000, 130000, 120000, 120000,
+        100000, 100000, 120000, 120000, 120000, 100000, 110000, 110000, 120000, 110000,
+        110000, 120000, 130000, 130000, 130000, 120000, 110000, 110000, 120000, 140000,
+        120000, 120000, 120000, 140000, 100000, 130000, 110000, 120000, 130000, 130000,
+        110000, 130000, 150000, 110000, 140000, 110000, 120000, 130000, 120000, 120000),
+    "hopper_param": (                                 # :107-113, per task id
+        60000, 70000, 70000, 70000, 40000, 50000, 60000, 80000, 110000, 80000,
+        180000, 150000, 80000, 60000, 60000, 130000, 60000, 50000, 70000, 150000,
+        200000, 100000, 130000, 150000, 70000, 100000, 50000, 100000, 100000, 150000,
+        60000, 70000, 100000, 50000, 70000, 40000, 60000, 60000, 80000, 60000,
+        110000, 50000, 70000, 80000, 70000, 100000, 100000, 70000, 250000, 70000),
+    "walker_param": (                                 # :115-121, per task id
+        220000, 220000, 200000, 240000, 240000, 140000, 160000, 200000, 240000, 200000,
+        140000, 260000, 120000, 240000, 200000, 160000, 160000, 160000, 200000, 140000,
+        300000, 240000, 200000, 240000, 200000, 180000, 180000, 200000, 240000, 200000,
+        160000, 220000, 180000, 200000, 240000, 260000, 200000, 170000, 240000, 320000,
+        160000, 200000, 240000, 260000, 200000, 160000, 160000, 140000, 240000, 220000),
+    "reach": (                                        # :123-126, per task id
+        23000, 23000, 8000, 23000, 35000, 12000, 6000, 13000, 11000, 10000,
+        8000, 14000, 7000, 11000, 10000, 10000, 21000, 6000, 36000, 17000),
+}
+# The OOD split has no list of its own: Ant-Dir's (same env and SAC), by task id.
+ORIGINAL_MEDIUM_STEPS["ant_dir_ood"] = ORIGINAL_MEDIUM_STEPS["ant_dir"]
+
+
 def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
-                    other_dt_steps: int) -> Dict[str, Dict[str, dict]]:
+                    other_dt_steps: int, medium_steps: Tuple[int, ...]
+                    ) -> Dict[str, Dict[str, dict]]:
     """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
-    and Mixed); default = a few CPU minutes (weak data, for trying the pipeline); smoke =
-    seconds plus MJX compile time."""
+    and Mixed) and the original's Medium checkpoints; default = a few CPU minutes (weak data,
+    for trying the pipeline; the paper's Medium rule); smoke = seconds plus MJX compile time."""
     other_data = dict(lr=other_lr, steps=other_dt_steps)
     return {
         "paper": {
@@ -291,7 +348,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
             # tasks (17 of 50 took the first checkpoint).
             "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
                         envs_per_task=50, updates_per_iteration=50),
-            "data": _MODE_ACTIONS,
+            "data": dict(medium_checkpoint_steps=medium_steps, **_MODE_ACTIONS),
             "world_model": dict(steps=50000, valid_every=2500),
             # Mixed precision (float32 parameters, softmax and residual stream): these runs are
             # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
@@ -325,16 +382,18 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
                     "ant_dir_ood": (2000, 5e-5, 500000, 5e-5, 500000),
                     "hopper_param": (10000, 5e-5, 100000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000, 5e-5, 100000)}.items():
-    _ENV_PRESETS[_env] = _mujoco_presets(*_args)
+    _ENV_PRESETS[_env] = _mujoco_presets(*_args, ORIGINAL_MEDIUM_STEPS[_env])
 
 
-def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
-    """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task); default and
+def _metaworld_presets(lr: float, medium_steps: Tuple[int, ...]) -> Dict[str, Dict[str, dict]]:
+    """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task; the original's
+    Medium checkpoints where its code has them, Reach, else the paper's rule); default and
     smoke shrink everything for a CPU (each step is a host call into a CPU simulator)."""
     return {
         "paper": {
             "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000),
-            "data": dict(episodes_per_task=300, **_MODE_ACTIONS),
+            "data": dict(episodes_per_task=300, medium_checkpoint_steps=medium_steps,
+                         **_MODE_ACTIONS),
             "world_model": dict(steps=50000, valid_every=2500),
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=500000),
         },
@@ -357,7 +416,7 @@ def _metaworld_presets(lr: float) -> Dict[str, Dict[str, dict]]:
 
 # Meta-DT learning rate per Meta-World env (paper Table 7).
 for _env, _lr in {"reach": 1e-7, "sweep": 1e-6, "door_lock": 1e-6}.items():
-    _ENV_PRESETS[_env] = _metaworld_presets(_lr)
+    _ENV_PRESETS[_env] = _metaworld_presets(_lr, ORIGINAL_MEDIUM_STEPS.get(_env, ()))
 for _name in ("paper", "default", "smoke"):
     PRESETS.register(_name, _name)
 
@@ -391,11 +450,12 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
                        ("world_model", WorldModelConfig), ("meta_dt", MetaDTConfig),
                        ("eval", EvalConfig), ("split", SplitConfig)):
         fields = stage_overrides.pop(stage, {})
-        unknown = set(fields) - {f.name for f in dataclasses.fields(cls)}
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(fields) - set(known)
         if unknown:
             raise ConfigError(f"unknown {stage} field(s) {sorted(unknown)}; valid: "
-                              f"{', '.join(f.name for f in dataclasses.fields(cls))}")
-        stages[stage] = cls(**fields)
+                              f"{', '.join(known)}")
+        stages[stage] = cls(**{k: as_field_value(known[k], v) for k, v in fields.items()})
     if stage_overrides:
         raise ConfigError(f"unknown config stage(s) {sorted(stage_overrides)}; valid: "
                           "sac, data, world_model, meta_dt, eval, split, td, corro, csro")
@@ -441,7 +501,8 @@ def validate(cfg: RunConfig) -> None:
           "a multiple of sac.save_every", s.total_steps)
     from envs import ENVS
     from metadt_jax.collect.sac import checkpoint_layout
-    horizon = ENVS.get(cfg.env).episode_len
+    env_class = ENVS.get(cfg.env)
+    horizon = env_class.episode_len
     try:
         checkpoint_layout(s, horizon)
     except ValueError as err:
@@ -452,11 +513,14 @@ def validate(cfg: RunConfig) -> None:
           s.total_steps)
     check(0 < d.medium_low <= d.medium_high < 1, "data.medium_low/medium_high",
           "0 < low <= high < 1", (d.medium_low, d.medium_high))
-    check(d.medium_checkpoint_step == 0 or (d.medium_checkpoint_step % s.save_every == 0 and
-                                            0 < d.medium_checkpoint_step <= s.total_steps),
-          "data.medium_checkpoint_step",
-          f"0 (the paper's normalised-return rule) or a multiple of sac.save_every "
-          f"({s.save_every}) up to sac.total_steps ({s.total_steps})", d.medium_checkpoint_step)
+    n_tasks = env_class.n_train_tasks + env_class.n_test_tasks
+    check(len(d.medium_checkpoint_steps) in (0, 1, n_tasks), "data.medium_checkpoint_steps",
+          f"[] (the normalised-return rule), one step for every task or one per task "
+          f"({n_tasks} steps)", list(d.medium_checkpoint_steps))
+    check(all(n % s.save_every == 0 and 0 < n <= s.total_steps
+              for n in d.medium_checkpoint_steps), "data.medium_checkpoint_steps",
+          f"multiples of sac.save_every ({s.save_every}) up to sac.total_steps "
+          f"({s.total_steps})", list(d.medium_checkpoint_steps))
     check(0 <= d.mixed_expert_fraction <= 1, "data.mixed_expert_fraction", "in [0, 1]",
           d.mixed_expert_fraction)
     check_choice("data.rollout_actions", d.rollout_actions, ROLLOUT_ACTIONS)
@@ -485,7 +549,7 @@ def validate(cfg: RunConfig) -> None:
     check(0 <= m.warmup_steps, "meta_dt.warmup_steps", "an integer >= 0", m.warmup_steps)
     check(0 <= m.no_prompt_steps <= m.steps, "meta_dt.no_prompt_steps", "in [0, steps]",
           m.no_prompt_steps)
-    n_train = ENVS.get(cfg.env).n_train_tasks
+    n_train = env_class.n_train_tasks
     check(0 <= cfg.split.train_tasks <= n_train, "split.train_tasks",
           f"in [0, {n_train}] (0 = all training tasks)", cfg.split.train_tasks)
     check_positive(("sac.lr", s.lr), ("world_model.lr", w.lr), ("meta_dt.lr", m.lr),

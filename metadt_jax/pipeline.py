@@ -22,9 +22,11 @@ import numpy as np
 import envs
 from metadt_jax.checkpoint import has_checkpoint, load_tree, remove, save_tree
 from metadt_jax.collect.build_datasets import (data_stage_hash, load_dataset_policies,
-                                               rollout_datasets, save_dataset_policies,
-                                               tasks_expert_not_above_random,
-                                               train_dataset_policies)
+                                               load_sac_record,
+                                               rollout_datasets, sac_stage_hash,
+                                               save_dataset_policies, save_sac_record,
+                                               select_dataset_policies,
+                                               tasks_expert_not_above_random, train_sac_record)
 from metadt_jax.compile_ahead import compile_ahead
 from metadt_jax.config import MODES, RunConfig, stage_hash
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
@@ -120,36 +122,66 @@ def dataset_path(cache: str, cfg: RunConfig, dataset_type: str, env) -> str:
     return os.path.join(cache, "datasets", folder, f"{dataset_type}.npz")
 
 
+def sac_record_path(cache: str, cfg: RunConfig, env) -> str:
+    """Where the SAC run behind `cfg`'s datasets is kept (every checkpoint's actor and the
+    scores, `save_sac_record`): by the SAC stage's hash, which the Medium rule and the
+    datasets' sizes are not part of, so that datasets of another rule reuse it."""
+    folder = f"{cfg.env}-{sac_stage_hash(env, cfg.sac, cfg.data)}"
+    return os.path.join(cache, "sac", folder, "checkpoints.npz")
+
+
+def ensure_sac_record(cfg: RunConfig, env, cache: str, progress: bool,
+                      checkpoint_every_s: float = 30.0, log_dir: str | None = None
+                      ) -> tuple:
+    """SAC and its checkpoint scores, unless kept in the cache: (SACRecord, trained now).
+    SAC's state is saved beside the record while it trains (an interrupted run resumes) and
+    removed once the record is written."""
+    path = sac_record_path(cache, cfg, env)
+    sac_hash, split = sac_stage_hash(env, cfg.sac, cfg.data), env.task_split()
+    if os.path.exists(path):
+        return load_sac_record(path, sac_hash, split), False
+    partial = os.path.join(os.path.dirname(path), "sac.partial")
+    record = train_sac_record(env, split, cfg.sac, cfg.data, progress, partial,
+                              checkpoint_every_s, log_dir)
+    save_sac_record(path, record, sac_hash, split)
+    remove(partial)
+    return record, True
+
+
 def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
                     checkpoint_every_s: float = 30.0, log_dir: str | None = None
                     ) -> OfflineDataset:
     """Stage 1: the medium, expert and mixed datasets, unless already on disk. They are rolled
     out of the dataset policies (`policies.npz` beside them: each task's Medium and Expert SAC
-    actor), which SAC trains only when that file is absent, so a cache that holds the few-MB
-    policies file alone regenerates the datasets in seconds."""
+    actor), so a cache that holds the few-MB policies file alone regenerates the datasets in
+    seconds. Without it the Medium rule picks them from the SAC run's checkpoints
+    (`ensure_sac_record`), which SAC trains only when the cache does not hold them: datasets
+    of another Medium rule cost no SAC."""
     paths = {t: dataset_path(cache, cfg, t, env) for t in ("medium", "expert", "mixed")}
     if not all(os.path.exists(p) for p in paths.values()):
-        folder = os.path.dirname(paths["medium"])
-        policies_path = policies_file(folder)
+        policies_path = policies_file(os.path.dirname(paths["medium"]))
         data_hash = data_stage_hash(env, cfg.sac, cfg.data)
         split = env.task_split()
-        trained = not os.path.exists(policies_path)
-        if trained:
-            policies = train_dataset_policies(
-                env, split, cfg.sac, cfg.data, progress,
-                os.path.join(folder, "sac.partial"), checkpoint_every_s, log_dir)
-            save_dataset_policies(policies_path, policies, data_hash, split)
-        else:
+        if os.path.exists(policies_path):
             policies = load_dataset_policies(policies_path, data_hash, split)
+            source = f"policies from {policies_path}"
+        else:
+            record, trained = ensure_sac_record(cfg, env, cache, progress, checkpoint_every_s,
+                                                log_dir)
+            policies = select_dataset_policies(record, cfg.sac, cfg.data)
+            save_dataset_policies(policies_path, policies, data_hash, split)
+            source = (_sac_parts(record.summary) if trained else
+                      f"SAC checkpoints from {sac_record_path(cache, cfg, env)} (no SAC)")
         t0 = time.perf_counter()
         datasets = rollout_datasets(env, split, cfg.sac, cfg.data, policies)
         t_rollouts, t0 = time.perf_counter() - t0, time.perf_counter()
         for name, path in paths.items():
             save_dataset(path, datasets[name])
         if progress:
-            source = _sac_parts(policies.summary) if trained else f"policies from {policies_path}"
             print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
-                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+                  f"{time.perf_counter() - t0:.1f} s; Medium: "
+                  f"{policies.summary.get('medium_rule', 'as recorded')}", file=sys.stderr,
+                  flush=True)
     dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
     unlearned = sac_unlearned_tasks(dataset)
     if unlearned:
@@ -177,6 +209,7 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
     t0 = time.perf_counter()
     loaded = {cfg.dataset: ensure_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir)}
     seconds = time.perf_counter() - t0
+    sac = loaded[cfg.dataset].metadata.get("sac", {})
     per_type = {}
     for kind in ("medium", "expert", "mixed"):
         path = dataset_path(cache, cfg, kind, env)
@@ -186,9 +219,15 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
                           "return_train_tasks": float(per_task[dataset.train_ids].mean()),
                           "return_test_tasks": float(per_task[dataset.test_ids].mean()),
                           "return_per_task": per_task.tolist(), "path": path}
-    sac = dataset.metadata.get("sac", {})
+        if sac:
+            per_type[kind].update(_normalised_returns(per_task, sac, dataset))
+    record = sac_record_path(cache, cfg, env)
     return {"env": cfg.env, "preset": cfg.preset,
             "data_hash": data_stage_hash(env, cfg.sac, cfg.data),
+            "sac_hash": sac_stage_hash(env, cfg.sac, cfg.data),
+            "medium_rule": sac.get("medium_rule"),
+            "sac_checkpoints": ({"path": record, "bytes": os.path.getsize(record)}
+                                if os.path.exists(record) else None),
             "datasets": per_type, "seconds": seconds,
             # The time of the SAC run that made these data (kept by a reused cache); `seconds`
             # is this call's, the whole stage when nothing was cached.
@@ -202,8 +241,26 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
             "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"}
 
 
+def _normalised_returns(per_task: np.ndarray, sac: dict, dataset: OfflineDataset) -> dict:
+    """A dataset's mean return per task [task] on the data stage's own scale, (R - R_random) /
+    (R_expert - R_random) with that task's R_random and Expert score (SAC's last checkpoint),
+    and its means over all, the training and the test tasks. Tasks SAC did not learn have no
+    such scale: None per task, and left out of the means (None if none is left)."""
+    r_random, r_expert = np.asarray(sac["random_return"]), np.asarray(sac["expert_return"])
+    learned = r_expert > r_random
+    normalised = (per_task - r_random) / np.where(learned, r_expert - r_random, 1.0)
+    mean = lambda ids: (float(normalised[ids][learned[ids]].mean())
+                        if learned[ids].any() else None)
+    everything = np.arange(len(per_task))
+    return {"normalised_mean": mean(everything),
+            "normalised_train_tasks": mean(dataset.train_ids),
+            "normalised_test_tasks": mean(dataset.test_ids),
+            "normalised_per_task": [float(v) if ok else None
+                                    for v, ok in zip(normalised, learned)]}
+
+
 def _sac_parts(summary: dict) -> str:
-    """SAC's part of the data stage's time (train_dataset_policies' record)."""
+    """SAC's part of the data stage's time (train_sac_record's record)."""
     return ", ".join([f"SAC {summary['sac_seconds']:.1f} s"] +
                      [f"{k.replace('_', ' ')} {v:.1f} s"
                       for k, v in summary["after_sac_seconds"].items()])

@@ -13,7 +13,7 @@ from jax.experimental.compilation_cache import compilation_cache
 
 import envs
 from experiments.run import main
-from metadt_jax.config import resolve
+from metadt_jax.config import ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.data.dataset import load_dataset
 from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, dataset_path,
                                  use_concurrent_gpu_schedule)
@@ -199,12 +199,27 @@ def test_datasets_only_reports_the_cached_data_and_stops(tmp_path, smoke_run, ca
         np.testing.assert_allclose(got["return_test_tasks"], per_task[45:].mean(), rtol=1e-6)
         np.testing.assert_allclose(got["return_train_tasks"], per_task[:45].mean(), rtol=1e-6)
         assert f"{kind} {got['return_mean']:.2f}" in printed
-    sac = data.metadata["sac"]
+        # The normalised score per task, (R - R_random) / (R_expert - R_random), with no
+        # scale (None) where SAC did not learn the task; the means over the learned ones.
+        sac = data.metadata["sac"]
+        r_random, r_expert = np.array(sac["random_return"]), np.array(sac["expert_return"])
+        learned = r_expert > r_random
+        want = (per_task - r_random) / np.where(learned, r_expert - r_random, 1)
+        got_per_task = got["normalised_per_task"]
+        assert [v is None for v in got_per_task] == (~learned).tolist()
+        np.testing.assert_allclose([v for v in got_per_task if v is not None], want[learned],
+                                   rtol=1e-5)
+        np.testing.assert_allclose(got["normalised_test_tasks"],
+                                   want[45:][learned[45:]].mean(), rtol=1e-5)
+        assert f"{kind} {got['return_mean']:.2f} ({got['normalised_mean']:.2f} normalised)" \
+            in printed
     assert report["expert_score_per_task"] == sac["expert_return"]
     assert report["random_return_per_task"] == sac["random_return"]
     assert report["sac_seconds"] == data.metadata["generator"]["sac_seconds"]
     assert report["sac_unlearned_task_ids"] == [
         i for i, (e, r) in enumerate(zip(sac["expert_return"], sac["random_return"])) if e <= r]
+    assert report["medium_rule"] == sac["medium_rule"] in printed
+    assert report["sac_checkpoints"]["bytes"] == os.path.getsize(report["sac_checkpoints"]["path"])
 
 
 def _one_error_line(capsys, argv, match):
@@ -314,7 +329,7 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
     def no_sac(*args, **kwargs):
         raise AssertionError("SAC ran although the policies file was there")
 
-    monkeypatch.setattr(pipeline, "train_dataset_policies", no_sac)
+    monkeypatch.setattr(pipeline, "train_sac_record", no_sac)
     pipeline.ensure_datasets(cfg, envs.make("point_robot"), new_cache, progress=False)
     for t in ("medium", "expert", "mixed"):
         old = load_dataset(dataset_path(cache, cfg, t, POINT_ROBOT))
@@ -322,6 +337,42 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
         assert new.metadata == old.metadata
         for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
             np.testing.assert_array_equal(getattr(new, name), getattr(old, name))
+
+
+def test_another_medium_rule_trains_no_sac_and_makes_a_fresh_runs_datasets(tmp_path, smoke_run,
+                                                                          monkeypatch):
+    """The data stage keeps every scored checkpoint of its SAC run: a run with another Medium
+    rule on that cache picks from them without SAC, and its datasets are those a fresh run
+    with that rule makes (bit for bit on CPU; SAC's seconds differ)."""
+    from metadt_jax import pipeline
+
+    _, cache, _, _ = smoke_run
+    default = resolve("point_robot", "smoke")
+    cfg = resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_steps": [80]}})
+    assert pipeline.sac_record_path(cache, cfg, POINT_ROBOT) == \
+        pipeline.sac_record_path(cache, default, POINT_ROBOT)
+    reused = str(tmp_path / "reused")
+    shutil.copytree(os.path.join(cache, "sac"), os.path.join(reused, "sac"))
+
+    def no_sac(*args, **kwargs):
+        raise AssertionError("SAC ran although its checkpoints were in the cache")
+
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "train_sac_record", no_sac)
+        pipeline.ensure_datasets(cfg, POINT_ROBOT, reused, progress=False)
+    fresh = str(tmp_path / "fresh")
+    pipeline.ensure_datasets(cfg, POINT_ROBOT, fresh, progress=False)
+    timing = lambda meta: {**meta, "generator": {**meta["generator"], "sac_seconds": 0},
+                           "sac": {**meta["sac"], "after_sac_seconds": 0}}
+    for t in ("medium", "expert", "mixed"):
+        got = load_dataset(dataset_path(reused, cfg, t, POINT_ROBOT))
+        want = load_dataset(dataset_path(fresh, cfg, t, POINT_ROBOT))
+        assert timing(got.metadata) == timing(want.metadata)
+        for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert got.metadata["sac"]["medium_checkpoint_step"] == [80] * 50
+    other = load_dataset(dataset_path(cache, default, "medium", POINT_ROBOT))
+    assert other.metadata["sac"]["medium_checkpoint_step"] != [80] * 50
 
 
 def test_corrupt_policies_file(capsys, tmp_path, smoke_run):
@@ -383,6 +434,11 @@ def test_help_and_dry_run(capsys):
     assert main(["--env", "point_robot", "--preset", "paper", "--dry-run"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["meta_dt"]["steps"] == 100000 and cfg["meta_dt"]["seq_len"] == 8
+    # Every MuJoCo env's Medium rule: the original's checkpoint steps (metadt_jax.config).
+    for env in envs.MJX_ENVS:
+        assert main(["--env", env, "--preset", "paper", "--dry-run"]) == 0
+        data = json.loads(capsys.readouterr().out)["data"]
+        assert data["medium_checkpoint_steps"] == list(ORIGINAL_MEDIUM_STEPS[env]), env
 
 
 def test_test_task_data_never_reaches_training(tmp_path, smoke_run):

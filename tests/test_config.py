@@ -137,10 +137,15 @@ def test_the_data_hash_holds_the_simulator_settings():
 
 
 def test_a_field_marked_hash_omits_default_keeps_the_hashes_at_its_default():
-    """data.medium_checkpoint_step came after datasets were saved under hashes without it: at
-    its default 0 the hash is that of the config without the field, so they stay valid."""
-    data = resolve("cheetah_vel", "paper").data
-    without = {k: v for k, v in dataclasses.asdict(data).items() if k != "medium_checkpoint_step"}
+    """data.medium_checkpoint_steps came after datasets were saved under hashes without it: at
+    its default (none: the normalised rule) the hash is that of the config without the field,
+    so they stay valid; a list of steps is another config."""
+    data = resolve("cheetah_vel", "default").data
+    assert data.medium_checkpoint_steps == ()
+    without = {k: v for k, v in dataclasses.asdict(data).items()
+               if k != "medium_checkpoint_steps"}
     assert stage_hash(data) == stage_hash(without)
-    fixed = dataclasses.replace(data, medium_checkpoint_step=60000)
+    fixed = dataclasses.replace(data, medium_checkpoint_steps=(60000,))
     assert stage_hash(fixed) != stage_hash(data)
+    per_task = dataclasses.replace(data, medium_checkpoint_steps=(60000,) * 50)
+    assert len({stage_hash(per_task), stage_hash(fixed), stage_hash(data)}) == 3

@@ -99,23 +99,6 @@ def test_tasks_whose_expert_is_no_better_than_random():
     assert tasks_expert_not_above_random(summary) == [1, 2]
 
 
-def test_medium_at_a_fixed_checkpoint_step():
-    """data.medium_checkpoint_step (the original's rule) takes that checkpoint of every task,
-    whatever its normalised score; checkpoint i is the actor after (i + 1) x save_every steps."""
-    scores = np.array([[-10.0, -6.0, -5.5, -3.0, 0.0], [-10.0, -9.0, -2.0, -1.0, 0.0]])
-    ids, _ = select_medium(scores, np.array([-10.0, -10.0]), 1 / 3, 1 / 2, fixed_checkpoint=3)
-    assert ids.tolist() == [3, 3]
-    env = envs.make("point_robot")
-    cfg = resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_step": 80}})
-    assert cfg.sac.save_every == 40
-    policies = train_dataset_policies(env, env.task_split(), cfg.sac, cfg.data, progress=False)
-    assert policies.summary["medium_checkpoint"] == [1] * 50
-    assert policies.summary["medium_checkpoint_step"] == [80] * 50
-    with pytest.raises(ConfigError, match="data.medium_checkpoint_step must be 0 .* a multiple "
-                                          "of sac.save_every \\(40\\) up to sac.total_steps"):
-        resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_step": 60}})
-
-
 def test_mixed_holds_the_expert_fraction_in_a_shuffled_order():
     # Medium episodes carry 0, expert episodes 1; each episode's value also encodes its own
     # index (value + index / 100) so the test sees which episodes were taken.

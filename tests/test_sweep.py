@@ -101,17 +101,21 @@ def test_a_cell_knows_the_later_cells_that_only_evaluate_its_models(tmp_path):
 
 
 def test_a_cell_saved_before_a_new_default_field_is_still_finished(tmp_path):
-    """Results written before data.medium_checkpoint_step existed (their config lacks it) are
-    this config's while it holds the field's default, and not another value's."""
+    """Results written before data.medium_checkpoint_steps existed (their config lacks it, or
+    holds the retired data.medium_checkpoint_step at its default 0) are this config's while it
+    holds the field's default, and not another value's."""
     args = argparse.Namespace(envs="point_robot", datasets="medium", algos="dt",
                               modes="zero_shot", study=None, preset="smoke", seed=0, num_seeds=1)
     ((cell, cfg),) = plan(args, {})
     path = cell.path(str(tmp_path))
     os.makedirs(path)
     old = cfg.to_dict()
-    del old["data"]["medium_checkpoint_step"]
-    with open(os.path.join(path, "results.json"), "w") as f:
-        json.dump({"config": old}, f)
-    assert is_finished(path, cfg)
-    ((_, fixed),) = plan(args, {"data": {"medium_checkpoint_step": 80}})
+    del old["data"]["medium_checkpoint_steps"]
+    for retired, finished in ((None, True), (0, True), (80, False)):
+        if retired is not None:
+            old["data"]["medium_checkpoint_step"] = retired
+        with open(os.path.join(path, "results.json"), "w") as f:
+            json.dump({"config": old}, f)
+        assert is_finished(path, cfg) == finished, retired
+    ((_, fixed),) = plan(args, {"data": {"medium_checkpoint_steps": [80]}})
     assert not is_finished(path, fixed)

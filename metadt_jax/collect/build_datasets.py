@@ -1,14 +1,17 @@
-"""Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint whose normalised
-return (R - R_random) / (R_expert - R_random) lies in [medium_low, medium_high] (or, with
-`data.medium_checkpoint_step`, every task's checkpoint at that step: the original's rule),
-Expert = the final (converged) policy, Mixed = the first (1 - f) of the medium and the first
-f of the expert episodes of each task. Trajectories sample the stochastic policy
-(`data.rollout_actions="stochastic"`, the original's Point-Robot data) or take its mode
-("deterministic", the original's MuJoCo and Meta-World data and the presets of those envs).
+"""Offline datasets from per-task SAC (paper App. B.2): Medium = a checkpoint chosen by the
+Medium rule (`medium_checkpoints`: fixed env steps per task, the original's rule and the paper
+presets', or the normalised return (R - R_random) / (R_expert - R_random) nearest the middle of
+[medium_low, medium_high], the paper's text), Expert = the final (converged) policy, Mixed =
+the first (1 - f) of the medium and the first f of the expert episodes of each task.
+Trajectories sample the stochastic policy (`data.rollout_actions="stochastic"`, the original's
+Point-Robot data) or take its mode ("deterministic", the original's MuJoCo and Meta-World data
+and the presets of those envs).
 
-Two stages: `train_dataset_policies` (SAC, scoring, selection: minutes on a GPU) gives a small
-`DatasetPolicies` (the chosen actors), and `rollout_datasets` rolls the datasets out of it
-(seconds). The policies file travels where the datasets are too large to."""
+Three steps: `train_sac_record` (SAC and the scores of all its checkpoints: minutes on a GPU)
+gives a `SACRecord` holding every checkpoint's actor; `select_dataset_policies` applies a
+Medium rule to it (no SAC: a new rule costs seconds) and gives a small `DatasetPolicies` (the
+chosen actors); `rollout_datasets` rolls the datasets out of that (seconds). The policies file
+travels where the datasets, and the checkpoints' file, are too large to."""
 from __future__ import annotations
 
 import functools
@@ -211,18 +214,44 @@ def checkpoint_and_random_returns(env: Env, tasks, checkpoints, cfg: SACConfig, 
 
 
 def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: float,
-                  fixed_checkpoint: Optional[int] = None):
-    """Per task, the checkpoint whose normalised score is closest to the middle of [low, high],
-    or checkpoint `fixed_checkpoint` of every task when one is given (the original's rule).
-    scores [task, n_ckpt], r_random [task] -> (ids [task], normalised [task, n_ckpt])."""
+                  fixed_checkpoints=None):
+    """Per task, the checkpoint whose normalised score is closest to the middle of [low, high]
+    (an in-range one first), or the checkpoints `fixed_checkpoints` when given: one index for
+    every task or one per task [task] (the original's rule). scores [task, n_ckpt], r_random
+    [task] -> (ids [task], normalised [task, n_ckpt])."""
     r_expert = scores[:, -1:]
     normalised = (scores - r_random[:, None]) / np.maximum(r_expert - r_random[:, None], 1e-8)
-    if fixed_checkpoint is not None:
-        return np.full(len(scores), fixed_checkpoint), normalised
+    if fixed_checkpoints is not None:
+        return np.broadcast_to(np.asarray(fixed_checkpoints), (len(scores),)).copy(), normalised
     distance = np.abs(normalised - (low + high) / 2)
     in_range = (normalised >= low) & (normalised <= high)
     # Prefer in-range checkpoints; fall back to the nearest one (recorded in the metadata).
     return np.argmin(np.where(in_range, distance, distance + 1e6), 1), normalised
+
+
+def medium_checkpoints(scores: np.ndarray, r_random: np.ndarray, data_cfg: DatasetConfig,
+                       save_every: int):
+    """`data_cfg`'s Medium rule on one SAC run's checkpoint scores [task, n_ckpt]: the fixed
+    env steps of `medium_checkpoint_steps` if it names any (checkpoint i holds the actor after
+    (i + 1) x save_every env steps), else the normalised-return window. -> (ids [task],
+    normalised [task, n_ckpt])."""
+    steps = data_cfg.medium_checkpoint_steps
+    fixed = np.asarray(steps) // save_every - 1 if steps else None
+    return select_medium(scores, r_random, data_cfg.medium_low, data_cfg.medium_high, fixed)
+
+
+def medium_rule_text(data_cfg: DatasetConfig) -> str:
+    """The Medium rule of `data_cfg` in words (the data report's and the progress line's)."""
+    steps = data_cfg.medium_checkpoint_steps
+    if len(steps) == 1:
+        return f"the checkpoint at {steps[0]} env steps on every task"
+    if steps:
+        return f"per-task checkpoints at {min(steps)}-{max(steps)} env steps"
+    low, high = data_cfg.medium_low, data_cfg.medium_high
+    if low == high:
+        return f"the checkpoint whose normalised return is nearest {low:.3g}"
+    return (f"the checkpoint whose normalised return is nearest {(low + high) / 2:.3g} within "
+            f"[{low:.3g}, {high:.3g}]")
 
 
 def tasks_expert_not_above_random(summary: dict) -> list:
@@ -272,25 +301,43 @@ class DatasetPolicies(NamedTuple):
     summary: dict
 
 
-def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
-                           data_cfg: DatasetConfig, progress: bool = True,
-                           partial_dir: str | None = None, checkpoint_every_s: float = 30.0,
-                           log_dir: str | None = None) -> DatasetPolicies:
-    """SAC on every task, checkpoint scoring and the Medium selection (paper App. B.2).
-    With `partial_dir`, SAC's state is saved there every `checkpoint_every_s` and an
-    interrupted run resumes from it; it is removed once the checkpoints are scored, so a run
-    killed while scoring redoes at most the SAC steps after the last save."""
+class SACRecord(NamedTuple):
+    """One SAC run on every task, scored: every checkpoint's actor (params [task, n_ckpt,
+    ...]) and a JSON-able record (`checkpoint_scores` [task][n_ckpt], `random_return` [task],
+    the last training episodes' returns, the stage's seconds). Every Medium rule picks from
+    it (`select_dataset_policies`), so a new rule costs no SAC run."""
+    checkpoints: dict
+    summary: dict
+
+
+def sac_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
+    """The hash of a SAC run and its checkpoint scores: the SAC config, the data seed (the keys
+    of SAC and of the scores), how the scores act, and the env's simulator settings; not the
+    Medium rule or the datasets' sizes, which only choose from and roll out of its checkpoints."""
+    settings = env.simulator_settings()
+    scored = {"seed": data_cfg.seed, "rollout_actions": data_cfg.rollout_actions}
+    return stage_hash(sac_cfg, scored, *([settings] if settings else []))
+
+
+def train_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
+                     progress: bool = True, partial_dir: str | None = None,
+                     checkpoint_every_s: float = 30.0, log_dir: str | None = None) -> SACRecord:
+    """SAC on every task and the scores of all its checkpoints and of the uniform-random
+    policy (paper App. B.2). With `partial_dir`, SAC's state is saved there every
+    `checkpoint_every_s` and an interrupted run resumes from it; the caller removes it once
+    the record is kept, so a run killed while scoring redoes at most the SAC steps after the
+    last save."""
     keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
-    config_hash = data_stage_hash(env, sac_cfg, data_cfg)
     batch = stage_batch(env, sac_cfg, data_cfg, n_tasks)
     # The rollout program of the scoring and the datasets compiles while SAC trains.
     rollout_program = compile_ahead(_episode_program(env, sac_cfg, data_cfg.rollout_actions),
                                     _call_shapes(env, sac_cfg, tasks, batch))
     checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
-        partial_dir, config_hash, checkpoint_every_s, progress, log_dir))
+        partial_dir, sac_stage_hash(env, sac_cfg, data_cfg), checkpoint_every_s, progress,
+        log_dir))
     t_sac = time.perf_counter() - t0
     # Wall-clock of each part after SAC: where the data stage's time goes. "scoring" includes
     # any wait for the rollout program's compile.
@@ -300,29 +347,48 @@ def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
         env, tasks, checkpoints, sac_cfg, keys.score, keys.random, data_cfg.rollout_actions,
         batch)
     seconds["scoring"] = time.perf_counter() - t0
-    if partial_dir is not None:
-        remove(partial_dir)
-    # Checkpoint i holds the actor after (i + 1) x save_every env steps.
-    medium_ids, normalised = select_medium(
-        scores, r_random, data_cfg.medium_low, data_cfg.medium_high,
-        data_cfg.medium_checkpoint_step // sac_cfg.save_every - 1
-        if data_cfg.medium_checkpoint_step else None)
-    chosen = normalised[np.arange(n_tasks), medium_ids]
-    pick = lambda ids: jax.tree.map(lambda x: np.asarray(x[jnp.arange(n_tasks), ids]),
-                                    checkpoints)
-    summary = {
+    return SACRecord(jax.tree.map(np.asarray, checkpoints), {
         "sac_seconds": t_sac, "after_sac_seconds": seconds,
-        "random_return": r_random.tolist(), "expert_return": scores[:, -1].tolist(),
+        "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist(),
+        "final_training_episode_return": train_returns[:, -1].tolist()})
+
+
+def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
+                            data_cfg: DatasetConfig) -> DatasetPolicies:
+    """Each task's Medium actor by `data_cfg`'s rule (`medium_checkpoints`) and its Expert, the
+    last checkpoint, with the record of the choice."""
+    scores = np.asarray(record.summary["checkpoint_scores"])
+    r_random = np.asarray(record.summary["random_return"])
+    n_tasks = len(scores)
+    medium_ids, normalised = medium_checkpoints(scores, r_random, data_cfg, sac_cfg.save_every)
+    chosen = normalised[np.arange(n_tasks), medium_ids]
+    pick = lambda ids: jax.tree.map(lambda x: x[np.arange(n_tasks), ids], record.checkpoints)
+    summary = {
+        **record.summary, "expert_return": scores[:, -1].tolist(),
+        "medium_rule": medium_rule_text(data_cfg),
         "medium_checkpoint": medium_ids.tolist(),
         "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
         "medium_normalised_return": chosen.tolist(),
         "medium_in_range": bool(np.all((chosen >= data_cfg.medium_low) &
                                        (chosen <= data_cfg.medium_high))),
-        "checkpoint_scores": scores.tolist(),
-        "final_training_episode_return": train_returns[:, -1].tolist(),
     }
-    return DatasetPolicies(pick(jnp.asarray(medium_ids)),
-                           pick(jnp.full(n_tasks, scores.shape[1] - 1)), summary)
+    return DatasetPolicies(pick(medium_ids), pick(np.full(n_tasks, scores.shape[1] - 1)),
+                           summary)
+
+
+def train_dataset_policies(env: Env, split: TaskSplit, sac_cfg: SACConfig,
+                           data_cfg: DatasetConfig, progress: bool = True,
+                           partial_dir: str | None = None, checkpoint_every_s: float = 30.0,
+                           log_dir: str | None = None) -> DatasetPolicies:
+    """SAC on every task, checkpoint scoring and the Medium selection (paper App. B.2):
+    `select_dataset_policies` of `train_sac_record`. With `partial_dir`, SAC's state is saved
+    there and an interrupted run resumes from it; it is removed once the checkpoints are
+    scored."""
+    record = train_sac_record(env, split, sac_cfg, data_cfg, progress, partial_dir,
+                              checkpoint_every_s, log_dir)
+    if partial_dir is not None:
+        remove(partial_dir)
+    return select_dataset_policies(record, sac_cfg, data_cfg)
 
 
 def rollout_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
@@ -374,47 +440,78 @@ def collect_datasets(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
 
 
 _POLICY_FORMAT = "metadt-jax dataset policies 1"
+_RECORD_FORMAT = "metadt-jax SAC checkpoints 1"
 
 
-def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str,
-                          split: TaskSplit) -> None:
-    """One zip archive (atomic write): every actor leaf as `<medium|expert>/<param path>.npy`
-    and metadata.json with the config hash, the task split and the selection summary."""
+def _write_archive(path: str, trees: Dict[str, dict], meta: dict) -> None:
+    """One zip archive (atomic write): every leaf of each tree as `<tree>/<param path>.npy`,
+    streamed into the archive, and metadata.json."""
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w") as archive:
-            for kind in ("medium", "expert"):
-                for name, leaf in flatten_dict(getattr(policies, kind), sep="/").items():
-                    buffer = io.BytesIO()
-                    np.save(buffer, np.asarray(leaf), allow_pickle=False)
-                    archive.writestr(f"{kind}/{name}.npy", buffer.getvalue())
-            archive.writestr("metadata.json", json.dumps(
-                {"format": _POLICY_FORMAT, "config_hash": config_hash,
-                 "split": split.to_json(), "summary": policies.summary}, sort_keys=True))
+            for kind, tree in trees.items():
+                for name, leaf in flatten_dict(tree, sep="/").items():
+                    with archive.open(f"{kind}/{name}.npy", "w", force_zip64=True) as member:
+                        np.save(member, np.asarray(leaf), allow_pickle=False)
+            archive.writestr("metadata.json", json.dumps(meta, sort_keys=True))
 
 
-def load_dataset_policies(path: str, config_hash: str, split: TaskSplit) -> DatasetPolicies:
-    """Reads `save_dataset_policies`' archive; raises DatasetError if it cannot be read or was
-    made for another SAC / dataset config or task split."""
+def _read_archive(path: str, what: str, archive_format: str, kinds: tuple, config_hash: str,
+                  split: TaskSplit) -> tuple:
+    """`_write_archive`'s (metadata, {tree: params}); raises DatasetError if it cannot be read,
+    is not `archive_format`, or was made for another config or task split."""
     try:
         with zipfile.ZipFile(path) as archive:
             meta = json.loads(archive.read("metadata.json"))
-            trees = {"medium": {}, "expert": {}}
+            trees = {kind: {} for kind in kinds}
             for member in archive.namelist():
                 kind, _, name = member.partition("/")
                 if kind in trees and name.endswith(".npy"):
                     trees[kind][name[:-4]] = np.load(io.BytesIO(archive.read(member)),
                                                      allow_pickle=False)
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as err:
-        raise DatasetError(f"dataset policies {path} cannot be read ({type(err).__name__}: "
+        raise DatasetError(f"{what} {path} cannot be read ({type(err).__name__}: "
                            f"{str(err)[:160]})") from None
-    if meta.get("format") != _POLICY_FORMAT or not trees["medium"] or not trees["expert"]:
-        raise DatasetError(f"dataset policies {path} is not a metadt-jax policy archive")
+    if meta.get("format") != archive_format or not all(trees.values()):
+        raise DatasetError(f"{what} {path} is not a metadt-jax {what} archive")
     if meta.get("config_hash") != config_hash:
-        raise DatasetError(f"dataset policies {path} were made for config "
+        raise DatasetError(f"{what} {path} were made for config "
                            f"{meta.get('config_hash')!r}, this run has {config_hash!r}")
     if not split.matches(meta.get("split")):
-        raise DatasetError(f"dataset policies {path} were made for another task split "
+        raise DatasetError(f"{what} {path} were made for another task split "
                            f"(tasks or train/test ids) than this env's; delete the file to "
                            f"retrain SAC")
-    return DatasetPolicies(unflatten_dict(trees["medium"], sep="/"),
-                           unflatten_dict(trees["expert"], sep="/"), meta["summary"])
+    return meta, {kind: unflatten_dict(tree, sep="/") for kind, tree in trees.items()}
+
+
+def save_dataset_policies(path: str, policies: DatasetPolicies, config_hash: str,
+                          split: TaskSplit) -> None:
+    """One zip archive (atomic write): every actor leaf as `<medium|expert>/<param path>.npy`
+    and metadata.json with the config hash, the task split and the selection summary."""
+    _write_archive(path, {"medium": policies.medium, "expert": policies.expert},
+                   {"format": _POLICY_FORMAT, "config_hash": config_hash,
+                    "split": split.to_json(), "summary": policies.summary})
+
+
+def load_dataset_policies(path: str, config_hash: str, split: TaskSplit) -> DatasetPolicies:
+    """Reads `save_dataset_policies`' archive; raises DatasetError if it cannot be read or was
+    made for another SAC / dataset config or task split."""
+    meta, trees = _read_archive(path, "dataset policies", _POLICY_FORMAT, ("medium", "expert"),
+                                config_hash, split)
+    return DatasetPolicies(trees["medium"], trees["expert"], meta["summary"])
+
+
+def save_sac_record(path: str, record: SACRecord, config_hash: str, split: TaskSplit) -> None:
+    """One zip archive (atomic write) of every checkpoint's actor, `actors/<param path>.npy`
+    [task, n_ckpt, ...], and metadata.json with the SAC stage's hash, the task split and the
+    scores. Its size is tasks x checkpoints x the actor's parameters x 4 bytes."""
+    _write_archive(path, {"actors": record.checkpoints},
+                   {"format": _RECORD_FORMAT, "config_hash": config_hash,
+                    "split": split.to_json(), "summary": record.summary})
+
+
+def load_sac_record(path: str, config_hash: str, split: TaskSplit) -> SACRecord:
+    """Reads `save_sac_record`'s archive; raises DatasetError if it cannot be read or was made
+    for another SAC run or task split."""
+    meta, trees = _read_archive(path, "SAC checkpoints", _RECORD_FORMAT, ("actors",),
+                                config_hash, split)
+    return SACRecord(trees["actors"], meta["summary"])

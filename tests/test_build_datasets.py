@@ -1,0 +1,132 @@
+"""The data stage's Medium rule and the SAC record it picks from (metadt_jax/collect/
+build_datasets.py): which checkpoint each rule takes, which hashes a rule is part of, and the
+record's file."""
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs import ENVS
+from metadt_jax.collect.build_datasets import (SACRecord, data_stage_hash, load_sac_record,
+                                               medium_checkpoints, medium_rule_text,
+                                               sac_stage_hash, save_sac_record, select_medium,
+                                               select_dataset_policies)
+from metadt_jax.config import ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.errors import ConfigError, DatasetError
+
+
+def _record(n_tasks: int, n_ckpt: int, seed: int = 0) -> SACRecord:
+    """A SAC record whose actor leaf [task, checkpoint, 2] holds (task, checkpoint), so a test
+    sees which checkpoint was picked; the scores rise with the checkpoint from R_random."""
+    rng = np.random.default_rng(seed)
+    ids = np.stack(np.meshgrid(np.arange(n_tasks), np.arange(n_ckpt), indexing="ij"), -1)
+    scores = -100 + np.cumsum(rng.uniform(0, 2, (n_tasks, n_ckpt)), 1)
+    return SACRecord({"layer": {"kernel": ids.astype(np.float32)}},
+                     {"checkpoint_scores": scores.tolist(),
+                      "random_return": [-100.0] * n_tasks, "sac_seconds": 1.0,
+                      "after_sac_seconds": {"scoring": 0.5},
+                      "final_training_episode_return": [0.0] * n_tasks})
+
+
+def test_fixed_checkpoints_one_for_every_task_or_one_per_task():
+    scores = np.array([[-10.0, -6.0, -5.5, -3.0, 0.0], [-10.0, -9.0, -2.0, -1.0, 0.0]])
+    r_random = np.array([-10.0, -10.0])
+    assert select_medium(scores, r_random, 1 / 3, 1 / 2, 3)[0].tolist() == [3, 3]
+    assert select_medium(scores, r_random, 1 / 3, 1 / 2, np.array([1, 2]))[0].tolist() == [1, 2]
+    # The normalised window: nearest 5/12 in [1/3, 1/2]; normalised = (R + 10) / 10.
+    ids, normalised = select_medium(scores, r_random, 1 / 3, 1 / 2)
+    assert ids.tolist() == [1, 1] and normalised[0, 1] == pytest.approx(0.4)
+    # low = high asks for one normalised score: the nearest checkpoint (none is in range).
+    data = dataclasses.replace(resolve("point_robot", "smoke").data, medium_low=0.7,
+                               medium_high=0.7)
+    assert medium_checkpoints(scores, r_random, data, 40)[0].tolist() == [3, 2]
+    # Env steps name checkpoints: checkpoint i holds the actor after (i + 1) x save_every.
+    data = dataclasses.replace(data, medium_checkpoint_steps=(80, 120))
+    assert medium_checkpoints(scores, r_random, data, 40)[0].tolist() == [1, 2]
+    assert medium_rule_text(data) == "per-task checkpoints at 80-120 env steps"
+
+
+@pytest.mark.parametrize("env_name", sorted(ORIGINAL_MEDIUM_STEPS))
+def test_the_paper_preset_picks_the_original_checkpoints(env_name):
+    """Every env whose original code fixes its Medium checkpoints (get_datasets.py) takes them
+    in the paper preset: the same step on every task, or each task id's own step."""
+    cfg = resolve(env_name, "paper")
+    steps = ORIGINAL_MEDIUM_STEPS[env_name]
+    assert cfg.data.medium_checkpoint_steps == steps
+    env_class = ENVS.get(env_name)
+    n_tasks = env_class.n_train_tasks + env_class.n_test_tasks
+    n_ckpt = cfg.sac.total_steps // cfg.sac.save_every
+    want = np.broadcast_to(np.asarray(steps), (n_tasks,))
+    policies = select_dataset_policies(_record(n_tasks, n_ckpt), cfg.sac, cfg.data)
+    assert policies.summary["medium_checkpoint_step"] == want.tolist()
+    picked = policies.medium["layer"]["kernel"]                    # [task, 2] = (task, ckpt)
+    np.testing.assert_array_equal(picked[:, 0], np.arange(n_tasks))
+    np.testing.assert_array_equal(picked[:, 1], want // cfg.sac.save_every - 1)
+    np.testing.assert_array_equal(policies.expert["layer"]["kernel"][:, 1], n_ckpt - 1)
+
+
+def test_the_paper_preset_keeps_the_papers_rule_where_the_original_fixes_none():
+    for env_name in ("point_robot", "sweep", "door_lock"):
+        assert resolve(env_name, "paper").data.medium_checkpoint_steps == ()
+    for env_name in ("cheetah_vel", "point_robot"):      # the CPU presets: the paper's rule
+        assert resolve(env_name, "default").data.medium_checkpoint_steps == ()
+
+
+def test_the_medium_rule_is_part_of_the_data_hash_and_not_of_the_sac_hash():
+    env = envs.make("cheetah_vel")
+    cfg = resolve("cheetah_vel", "paper")
+    rules = [cfg.data] + [dataclasses.replace(cfg.data, **change) for change in (
+        {"medium_checkpoint_steps": ()}, {"medium_checkpoint_steps": (62000,)},
+        {"medium_checkpoint_steps": (60000,) * 49 + (62000,)},
+        {"medium_checkpoint_steps": (), "medium_low": 0.7, "medium_high": 0.7},
+        {"episodes_per_task": 50})]
+    assert len({data_stage_hash(env, cfg.sac, d) for d in rules}) == len(rules)
+    assert len({sac_stage_hash(env, cfg.sac, d) for d in rules}) == 1
+    # What SAC or its scores depend on is part of both.
+    for sac, data in ((dataclasses.replace(cfg.sac, total_steps=400000), cfg.data),
+                      (cfg.sac, dataclasses.replace(cfg.data, seed=1)),
+                      (cfg.sac, dataclasses.replace(cfg.data, rollout_actions="stochastic"))):
+        assert sac_stage_hash(env, sac, data) != sac_stage_hash(env, cfg.sac, cfg.data)
+        assert data_stage_hash(env, sac, data) != data_stage_hash(env, cfg.sac, cfg.data)
+
+
+def test_medium_steps_are_checked_against_the_sac_run_and_the_task_count():
+    for value, accepted in (([60000] * 3, "\\[\\] \\(the normalised-return rule\\), one step "
+                                          "for every task or one per task \\(50 steps\\)"),
+                            ([61000], "multiples of sac.save_every \\(2000\\) up to "
+                                      "sac.total_steps \\(500000\\)"),
+                            ([502000], "multiples of sac.save_every"),
+                            ("60k", "a list of integers"), ([60000.0], "a list of integers")):
+        with pytest.raises(ConfigError, match=f"data.medium_checkpoint_steps must be {accepted}"):
+            resolve("cheetah_vel", "paper", overrides={"data": {"medium_checkpoint_steps": value}})
+    # One integer is one step for every task; JSON's list is the config's tuple.
+    assert resolve("cheetah_vel", "paper", overrides={"data": {"medium_checkpoint_steps": 62000}}
+                   ).data.medium_checkpoint_steps == (62000,)
+    assert resolve("cheetah_vel", "paper", overrides={"data": {"medium_checkpoint_steps": []}}
+                   ).data.medium_checkpoint_steps == ()
+
+
+def test_sac_record_file_round_trip_and_refusals(tmp_path):
+    record = _record(50, 4)
+    path = str(tmp_path / "checkpoints.npz")
+    split = envs.make("point_robot").task_split()
+    save_sac_record(path, record, "abc", split)
+    loaded = load_sac_record(path, "abc", split)
+    assert loaded.summary == record.summary
+    assert jax.tree.structure(loaded.checkpoints) == jax.tree.structure(record.checkpoints)
+    jax.tree.map(np.testing.assert_array_equal, loaded.checkpoints, record.checkpoints)
+    # The same choice from the file as from memory (the scores survive JSON exactly).
+    data = resolve("point_robot", "smoke").data
+    cfg = resolve("point_robot", "smoke").sac
+    assert select_dataset_policies(loaded, cfg, data).summary == \
+        select_dataset_policies(record, cfg, data).summary
+    with pytest.raises(DatasetError, match="SAC checkpoints .* made for config 'abc', this "
+                                           "run has 'xyz'"):
+        load_sac_record(path, "xyz", split)
+    with pytest.raises(DatasetError, match="made for another task split"):
+        load_sac_record(path, "abc", dataclasses.replace(split, test_ids=split.test_ids[:-1]))
+    open(path, "wb").write(b"not a zip")
+    with pytest.raises(DatasetError, match="SAC checkpoints .* cannot be read"):
+        load_sac_record(path, "abc", split)
