@@ -131,6 +131,11 @@ class MetaDTConfig:
 class EvalConfig:
     zero_shot_episodes: int = 5    # independent episodes per test task
     few_shot_episodes: int = 5     # sequential episodes per test task (first one has no prompt)
+    # Few-shot D_demo (Alg. 4): each step's prompt trajectory is drawn from the agent's
+    # `prompt_top_episodes` highest-return finished episodes in the task, as training draws
+    # it from the data's top few (Alg. 2 line 2) and the original's evaluation from its top 3
+    # (train_meta_dt.py:411); 0 = every finished episode (the paper's pseudo-code).
+    prompt_top_episodes: int = 1
     target_return: str = "train_task_best_mean"   # G*, from training tasks only
     train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
     eval_every: int = 0            # test return (both modes) every N training steps; 0 = end only
@@ -495,6 +500,8 @@ def validate(cfg: RunConfig) -> None:
                         ("eval.zero_shot_episodes", e.zero_shot_episodes),
                         ("eval.few_shot_episodes", e.few_shot_episodes),
                         ("eval.train_tasks_evaluated", e.train_tasks_evaluated))
+    check(e.prompt_top_episodes >= 0, "eval.prompt_top_episodes",
+          "an integer >= 0 (0 = every finished episode)", e.prompt_top_episodes)
     check(0 <= s.warmup_steps < s.total_steps, "sac.warmup_steps",
           "in [0, sac.total_steps)", s.warmup_steps)
     check(s.total_steps % s.save_every == 0, "sac.total_steps",

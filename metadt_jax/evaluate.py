@@ -38,6 +38,7 @@ class DemoBank(NamedTuple):
     obs: jax.Array        # [N, T, obs_dim] normalised
     actions: jax.Array    # [N, T, act_dim] in [-1, 1]
     window_sums: jax.Array  # [N, T - k + 1] world-model error of every prompt window
+    returns: jax.Array    # [N] each trajectory's return (unscaled)
     count: jax.Array      # [] trajectories stored
 
 
@@ -64,6 +65,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
     high, scale = env.action_high, env.rtg_scale
     histogram = dt_cfg.return_token == "histogram"
     demo_prompts = dt_cfg.prompt_source == "expert_demos"
+    top_episodes = eval_cfg.prompt_top_episodes
 
     def returns_of(params: PolicyParams, rewards):
         """The return slot of a finished trajectory: [T] -> [T] or [T, bins]."""
@@ -111,7 +113,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             prompt, prompt_on = None, has_bank.astype(jnp.float32)
             if dt_cfg.use_prompt:
                 # Alg. 4 line 7 / Alg. 3: a stored trajectory, then its window by the rule.
-                d = jax.random.randint(k_demo, (), 0, jnp.maximum(bank.count, 1))
+                d = prompt_trajectory(bank, k_demo)
                 start = select_prompt_start(bank.window_sums[d], k_start,
                                             dt_cfg.prompt_selection)
                 prompt = prompt_segment(bank.rtg[d], bank.obs[d], bank.actions[d], start, k)
@@ -136,17 +138,29 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                                        (jnp.arange(T), jax.random.split(k_steps, T)))
         return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"])
 
+    def prompt_trajectory(bank: DemoBank, key) -> jax.Array:
+        """Index of the stored trajectory a prompt comes from: uniform over the bank's
+        expert demonstrations (Prompt-DT's protocol; they are the task's top ones already),
+        or over the agent's eval.prompt_top_episodes highest-return finished episodes
+        (all of them with 0)."""
+        if demo_prompts or top_episodes == 0:
+            return jax.random.randint(key, (), 0, jnp.maximum(bank.count, 1))
+        stored = jnp.arange(bank.returns.shape[0]) < bank.count
+        ranked = jnp.argsort(-jnp.where(stored, bank.returns, -jnp.inf))   # best first
+        pool = jnp.clip(bank.count, 1, top_episodes)
+        return ranked[jax.random.randint(key, (), 0, pool)]
+
     def empty_bank(n: int) -> DemoBank:
         return DemoBank(jnp.zeros((n, T) + return_shape(dt_cfg)),
                         jnp.zeros((n, T, env.obs_dim)), jnp.zeros((n, T, env.act_dim)),
-                        jnp.zeros((n, T - k + 1)), jnp.zeros((), jnp.int32))
+                        jnp.zeros((n, T - k + 1)), jnp.zeros(n), jnp.zeros((), jnp.int32))
 
     def demo_bank(params: PolicyParams, observations, actions, rewards) -> DemoBank:
         """A full bank of given trajectories ([N, T, ...]): the test task's expert demos."""
         n = rewards.shape[0]
         return DemoBank(jax.vmap(lambda r: returns_of(params, r))(rewards),
                         (observations - params.obs_mean) / params.obs_std, actions / high,
-                        jnp.zeros((n, T - k + 1)), jnp.asarray(n, jnp.int32))
+                        jnp.zeros((n, T - k + 1)), rewards.sum(-1), jnp.asarray(n, jnp.int32))
 
     def add_to_bank(params: PolicyParams, bank: DemoBank, ep: Episode) -> DemoBank:
         if dt_cfg.use_prompt and dt_cfg.prompt_selection != "random":
@@ -159,7 +173,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         return DemoBank(bank.rtg.at[i].set(returns_of(params, ep.rewards)),
                         bank.obs.at[i].set((ep.observations - params.obs_mean) / params.obs_std),
                         bank.actions.at[i].set(ep.actions / high),
-                        bank.window_sums.at[i].set(sums), i + 1)
+                        bank.window_sums.at[i].set(sums),
+                        bank.returns.at[i].set(ep.rewards.sum()), i + 1)
 
     def independent_episodes(params, tasks, key, n, banks) -> jax.Array:
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]

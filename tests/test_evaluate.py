@@ -99,3 +99,31 @@ def test_eval_window_matches_training_window(setup):
         segment = main_segment(data, 0, 0, t, DT.seq_len)
         action = dt.apply(params.transformer, segment, no_prompt, 0.0)[-1] * env.action_high
         np.testing.assert_allclose(action, episode.actions[t], rtol=1e-4, atol=1e-6)
+
+
+def test_few_shot_prompts_come_from_the_best_finished_episodes(setup):
+    """With eval.prompt_top_episodes = 1 every prompt is a window of the highest-return
+    finished episode: the episode run with a bank of a worse and the best trajectory is the
+    one run with the best alone. With 0 (every finished episode) the worse one is drawn too
+    and the episode changes."""
+    env, wm, dt, params, _ = setup
+    task = {"goal": jnp.array([0.4, -0.2])}
+    best = make_evaluator(env, WM, DT, EvalConfig(prompt_top_episodes=1), dt, wm)
+    every = make_evaluator(env, WM, DT, EvalConfig(prompt_top_episodes=0), dt, wm)
+    good = jax.jit(best.run_episode)(params, task, jax.random.key(8), best.empty_bank(1))
+    worse = good._replace(observations=good.observations + 0.3, rewards=good.rewards - 1.0)
+
+    def bank(ev, episodes):
+        fields = ("observations", "actions", "rewards")
+        return ev.demo_bank(params, *[jnp.stack([getattr(e, f) for e in episodes])
+                                      for f in fields])
+
+    both = bank(best, [worse, good])
+    assert both.returns.tolist() == pytest.approx([float(worse.rewards.sum()),
+                                                   float(good.rewards.sum())])
+    key = jax.random.key(9)
+    alone = best.run_episode(params, task, key, bank(best, [good]))
+    np.testing.assert_array_equal(best.run_episode(params, task, key, both).actions,
+                                  alone.actions)
+    mixed = every.run_episode(params, task, key, bank(every, [worse, good]))
+    assert np.abs(np.asarray(mixed.actions - alone.actions)).max() > 1e-4
