@@ -45,10 +45,9 @@ from envs.metaworld_worker import ACT_DIM, HORIZON, N_TEST, N_TRAIN, OBS_DIM
 REPLY_TIMEOUT_S = 120.0
 WORKER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metaworld_worker.py")
 # Simulators one pool holds at most: the most episodes that may run at once
-# (MetaWorldEnv.max_parallel_episodes; the data stage keeps below it). One v3 simulator took
-# 20.6-21.8 MB and 150-180 ms to build on a 2-core CPU (reach, sweep, door-lock), so 1,024
-# (64 for each of 16 workers, enough to keep every core busy) need about 22 GB; smaller
-# machines hold what fits in half their memory.
+# (MetaWorldEnv.max_parallel_episodes; the data stage keeps below it). One v3 simulator holds
+# 20.6-21.8 MB (reach, sweep, door-lock), so 1,024 (64 for each of 16 workers, enough to keep
+# every core busy) need about 22 GB; smaller machines hold what fits in half their memory.
 MAX_SIMULATORS, SIMULATOR_MB = 1024, 22
 
 

@@ -23,6 +23,10 @@ class Registry:
             raise ValueError(f"{self.kind} {name!r} is registered twice")
         self._entries[name] = factory
 
+    def unregister(self, name: str) -> None:
+        """Removes an entry (a plug-in's, say); unknown names raise UnknownNameError."""
+        del self._entries[self.check(name)]
+
     def names(self) -> list:
         return sorted(self._entries)
 

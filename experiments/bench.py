@@ -14,9 +14,9 @@
   writes, each timed once, as the stage runs them.
 - train: world-model and Meta-DT training steps/s at the paper's Cheetah-Vel shapes (batch
   128, K = 20, k = 5, state 20, action 6), all seeds in one program as the pipeline builds it
-  on this backend (`metadt_jax.seeds.seed_program`: side by side on CPU, vmapped elsewhere) and,
-  with several seeds, the other program too, beside a PyTorch eager model of the same shapes
-  timed in the same process (skipped, with a note, without torch).
+  on this backend (`metadt_jax.core.seeds.seed_program`: side by side on CPU, vmapped
+  elsewhere) and, with several seeds, the other program too, beside a PyTorch eager model of
+  the same shapes timed in the same process (skipped, with a note, without torch).
 - eval: seconds for 5 test tasks x 5 episodes x `--seeds` seeds after compile, and the
   compile time, for zero-shot and few-shot.
 - --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds, both modes as a
@@ -40,7 +40,7 @@ import numpy as np
 from experiments.cli_types import (PAPER_MJX_ENVS, appendable_file, choice_list, env_name,
                                    mjx_env_list, positive_int, positive_int_list)
 from metadt_jax.pipeline import use_concurrent_gpu_schedule
-from metadt_jax.seeds import SEED_PROGRAMS, seed_program_name
+from metadt_jax.core.seeds import SEED_PROGRAMS, seed_program_name
 
 OBS, ACT, LATENT, T = 20, 6, 16, 200     # Cheetah-Vel
 
@@ -63,12 +63,12 @@ def _timed(fn, *args):
 
 
 def _paper_dt_config():
-    from metadt_jax.config import resolve
+    from metadt_jax.configs import resolve
     return resolve("cheetah_vel", "paper")
 
 
 def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
-    from metadt_jax.train.meta_dt import DTData
+    from metadt_jax.algos.meta_dt.train_transformer import DTData
     r = np.random.default_rng(0)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     return DTData(f32(r.normal(size=(n_tasks, n_episodes, T, OBS))),
@@ -81,8 +81,8 @@ def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
 
 def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
     import dataclasses
-    from metadt_jax.train.meta_dt import make_meta_dt_train
-    from metadt_jax.train.world_model import make_world_model_train
+    from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train
+    from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
     cfg = _paper_dt_config()
     data = _synthetic_dt_data(cfg)
     keys = jax.random.split(jax.random.key(0), n_seeds)
@@ -207,9 +207,10 @@ def bench_torch_reference(m, steps: int) -> dict:
 
 def bench_eval(n_seeds: int) -> list:
     import envs
-    from metadt_jax.evaluate import PolicyParams, make_evaluator
-    from metadt_jax.train.meta_dt import dummy_inputs, make_transformer
-    from metadt_jax.train.world_model import make_world_model_train
+    from metadt_jax.algos.meta_dt.evaluate import PolicyParams, make_evaluator
+    from metadt_jax.algos.meta_dt.inputs import dummy_inputs
+    from metadt_jax.algos.meta_dt.train_transformer import make_transformer
+    from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
     cfg = _paper_dt_config()
     env = envs.make("cheetah_vel")
     dt = make_transformer(cfg.meta_dt, ACT, T)
@@ -242,8 +243,9 @@ def bench_data(name: str, preset: str = "paper") -> list:
     the weights, so the parts cost what they cost after the full SAC without training it."""
     import envs
     from metadt_jax.collect import build_datasets as data_stage
-    from metadt_jax.collect.sac import checkpoint_layout, make_sac
-    from metadt_jax.config import resolve
+    from metadt_jax.collect.sac import make_sac
+    from metadt_jax.configs import resolve
+    from metadt_jax.configs.stages import checkpoint_layout
     from metadt_jax.data.dataset import save_dataset
     cfg = resolve(name, preset)
     env = envs.make(name)
@@ -325,7 +327,7 @@ def bench_pipeline(env: str, n_seeds: int) -> list:
     a fresh cache (datasets, models, persistent XLA programs), the first mode's run trains
     every stage and compiles the second's evaluation ahead; the second loads the models and
     evaluates. A row per mode (wall-clock, stage seconds, test return) and one with the total."""
-    from metadt_jax.config import MODES, resolve
+    from metadt_jax.configs import MODES, resolve
     from metadt_jax.pipeline import compilation_cache_of, run
     rows = []
     with tempfile.TemporaryDirectory() as tmp, compilation_cache_of(f"{tmp}/cache"):
@@ -350,7 +352,7 @@ def bench_list(text: str) -> tuple:
 
 
 def dtype_list(text: str) -> tuple:
-    from metadt_jax.config import CHOICES
+    from metadt_jax.configs import CHOICES
     return choice_list(text, CHOICES["compute_dtype"], "dtype")
 
 

@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from metadt_jax.data.dataset import load_dataset, save_dataset
     from metadt_jax.data.minari_io import export_minari, import_minari
-    from metadt_jax.errors import USER_ERRORS
+    from metadt_jax.core.errors import USER_ERRORS
     try:
         if args.action == "export":
             if not args.dataset:

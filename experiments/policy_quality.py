@@ -59,8 +59,9 @@ def main(argv=None) -> int:
     from experiments.run import error_exit
     try:
         import envs
-        from metadt_jax.collect.build_datasets import data_stage_hash, load_dataset_policies
-        from metadt_jax.config import resolve
+        from metadt_jax.cache import data_stage_hash
+        from metadt_jax.collect.build_datasets import load_dataset_policies
+        from metadt_jax.configs import resolve
         cfg = resolve(args.env, args.preset)
         env = envs.make(args.env)
         split = env.task_split()

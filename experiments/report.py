@@ -67,7 +67,7 @@ def find_runs(root: str) -> List[dict]:
 def load_paper(path: str) -> dict:
     """The paper's tables: a JSON object of table name -> object (a table left out has no
     figures to show)."""
-    from metadt_jax.errors import ConfigError
+    from metadt_jax.core.errors import ConfigError
     try:
         with open(path) as f:
             paper = json.load(f)
@@ -167,7 +167,7 @@ def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from metadt_jax.io import atomic_path
+    from metadt_jax.core.io import atomic_path
     groups: Dict[Tuple[str, str, str], List[dict]] = defaultdict(list)
     for r in runs:
         curve = r.get("test_return_curve", {})
@@ -199,8 +199,8 @@ def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
 
 def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
     """Writes root/report.md (and root/curves/*.png); returns the markdown."""
-    from metadt_jax.errors import ConfigError
-    from metadt_jax.io import write_text
+    from metadt_jax.core.errors import ConfigError
+    from metadt_jax.core.io import write_text
     if not os.path.isdir(root):
         raise ConfigError(f"{root} is not a directory of runs")
     paper = load_paper(paper_path)
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     p.add_argument("dir", help="a sweep directory or any directory holding runs")
     p.add_argument("--paper", default=PAPER_RESULTS, help="the paper's tables (JSON)")
     args = p.parse_args(argv)
-    from metadt_jax.errors import USER_ERRORS
+    from metadt_jax.core.errors import USER_ERRORS
     try:
         print(build_report(args.dir, args.paper))
     except (OSError, ValueError, *USER_ERRORS) as err:

@@ -12,7 +12,7 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     from envs import registered_names
-    from metadt_jax.config import DATASETS, MODES, PRESETS, algo_names
+    from metadt_jax.configs import DATASETS, MODES, PRESETS, algo_names
     p = argparse.ArgumentParser(
         prog="python -m experiments.run",
         description="Generate the offline datasets (per-task SAC), pretrain the context-aware "
@@ -67,7 +67,7 @@ def error_exit(err: BaseException, interrupted: str = "interrupted") -> int:
     """A CLI failure as one `error:` line on stderr and its exit code (130 for Ctrl-C or
     SIGTERM, else 2); a bug (an error with no user-facing line) is re-raised with its
     traceback."""
-    from metadt_jax.errors import error_line
+    from metadt_jax.core.errors import error_line
     if isinstance(err, KeyboardInterrupt):
         # A stage stopped by SIGTERM says where it stopped and where its state is.
         line, code = (f"{interrupted}: {err}" if str(err) else interrupted), 130
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     # argparse's own usage errors already print one line and exit 2.
     args = parser.parse_args(argv)
-    from metadt_jax.config import resolve
+    from metadt_jax.configs import resolve
     try:
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
         devices = _int("devices", args.devices)
@@ -147,8 +147,9 @@ def main(argv=None) -> int:
 
 def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: float) -> int:
     import envs
-    from metadt_jax.io import write_json
-    from metadt_jax.pipeline import check_output_dir, dataset_report
+    from metadt_jax.core.io import write_json
+    from metadt_jax.collect.data_stage import dataset_report
+    from metadt_jax.pipeline import check_output_dir
     check_output_dir(out)
     report = dataset_report(cfg, envs.make(cfg.env), cache, progress, checkpoint_every,
                             os.path.join(out, "logs"))

@@ -50,7 +50,7 @@ def schedule_run(env, tasks, sac_cfg, updates: int) -> list:
     from metadt_jax.collect.build_datasets import score_checkpoints, train_sac
     from metadt_jax.collect.rollout import rollout_episodes
     from metadt_jax.collect.sac import make_policy
-    from metadt_jax.config import ROLLOUT_ACTIONS
+    from metadt_jax.configs import ROLLOUT_ACTIONS
     cfg = dataclasses.replace(sac_cfg, updates_per_iteration=updates)
     t0 = time.perf_counter()
     checkpoints, _ = train_sac(env, tasks, cfg, jax.random.key(0))
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import envs
     from experiments.run import UsageError, error_exit
-    from metadt_jax.config import resolve
+    from metadt_jax.configs import resolve
     env = envs.make(args.env)
     split = env.task_split()
     n_tasks = len(split.train_ids) + len(split.test_ids)

@@ -59,7 +59,7 @@ def _list(text: str) -> List[str]:
 
 def plan(args, overrides: Dict[str, Dict]) -> List[Tuple[Cell, object]]:
     """Every cell with its resolved config; raises on the first bad name or value."""
-    from metadt_jax.config import resolve
+    from metadt_jax.configs import resolve
     study_values = [None]
     if args.study:
         stage, field, values = STUDIES.get(args.study)
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     from experiments.run import error_exit, parse_overrides
-    from metadt_jax.io import write_json
+    from metadt_jax.core.io import write_json
     try:
         if args.study:
             STUDIES.check(args.study)

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax.config import ALGOS, EvalConfig, WorldModelConfig, resolve
+from metadt_jax.configs import ALGORITHMS, EvalConfig, WorldModelConfig, resolve
 from metadt_jax.data.sampling import future_reward_histograms, past_reward_histogram
-from metadt_jax.evaluate import PolicyParams, make_evaluator, needs_expert_demos
-from metadt_jax.prompt import select_prompt_start
-from metadt_jax.train.meta_dt import (DTData, dummy_inputs, make_meta_dt_train,
-                                      make_transformer, return_shape)
+from metadt_jax.algos.meta_dt.evaluate import PolicyParams, make_evaluator, needs_expert_demos
+from metadt_jax.algos.meta_dt.prompt import select_prompt_start
+from metadt_jax.algos.meta_dt.inputs import dummy_inputs, return_shape
+from metadt_jax.algos.meta_dt.train_transformer import DTData, make_meta_dt_train, make_transformer
 
 
 def test_reward_histograms_by_hand():
@@ -44,7 +44,8 @@ def _data(cfg, n_tasks=3, n_episodes=4, T=20, latent=16):
                               jnp.float32))
 
 
-@pytest.mark.parametrize("algo", ALGOS.names())
+@pytest.mark.parametrize("algo", [a for a in ALGORITHMS.names()
+                                  if ALGORITHMS.get(a).family == "meta_dt"])
 def test_every_variant_builds_and_trains(algo):
     cfg = _tiny(algo)
     model, init, run = make_meta_dt_train(cfg, 2, 2, 16, 20)

@@ -1,6 +1,6 @@
 """The data stage's Medium rule and the SAC record it picks from (metadt_jax/collect/
-build_datasets.py): which checkpoint each rule takes, which hashes a rule is part of, and the
-record's file."""
+build_datasets.py): which checkpoint each rule takes, and the record's file (the hashes a rule
+is part of: tests/test_cache.py)."""
 import dataclasses
 
 import jax
@@ -9,12 +9,11 @@ import pytest
 
 import envs
 from envs import ENVS
-from metadt_jax.collect.build_datasets import (SACRecord, data_stage_hash, load_sac_record,
-                                               medium_checkpoints, medium_rule_text,
-                                               sac_stage_hash, save_sac_record, select_medium,
-                                               select_dataset_policies)
-from metadt_jax.config import ORIGINAL_MEDIUM_STEPS, resolve
-from metadt_jax.errors import ConfigError, DatasetError
+from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, medium_checkpoints,
+                                               medium_rule_text, save_sac_record,
+                                               select_dataset_policies, select_medium)
+from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.core.errors import ConfigError, DatasetError
 
 
 def _record(n_tasks: int, n_ckpt: int, seed: int = 0) -> SACRecord:
@@ -72,24 +71,6 @@ def test_the_paper_preset_keeps_the_papers_rule_where_the_original_fixes_none():
         assert resolve(env_name, "paper").data.medium_checkpoint_steps == ()
     for env_name in ("cheetah_vel", "point_robot"):      # the CPU presets: the paper's rule
         assert resolve(env_name, "default").data.medium_checkpoint_steps == ()
-
-
-def test_the_medium_rule_is_part_of_the_data_hash_and_not_of_the_sac_hash():
-    env = envs.make("cheetah_vel")
-    cfg = resolve("cheetah_vel", "paper")
-    rules = [cfg.data] + [dataclasses.replace(cfg.data, **change) for change in (
-        {"medium_checkpoint_steps": ()}, {"medium_checkpoint_steps": (62000,)},
-        {"medium_checkpoint_steps": (60000,) * 49 + (62000,)},
-        {"medium_checkpoint_steps": (), "medium_low": 0.7, "medium_high": 0.7},
-        {"episodes_per_task": 50})]
-    assert len({data_stage_hash(env, cfg.sac, d) for d in rules}) == len(rules)
-    assert len({sac_stage_hash(env, cfg.sac, d) for d in rules}) == 1
-    # What SAC or its scores depend on is part of both.
-    for sac, data in ((dataclasses.replace(cfg.sac, total_steps=400000), cfg.data),
-                      (cfg.sac, dataclasses.replace(cfg.data, seed=1)),
-                      (cfg.sac, dataclasses.replace(cfg.data, rollout_actions="stochastic"))):
-        assert sac_stage_hash(env, sac, data) != sac_stage_hash(env, cfg.sac, cfg.data)
-        assert data_stage_hash(env, sac, data) != data_stage_hash(env, cfg.sac, cfg.data)
 
 
 def test_medium_steps_are_checked_against_the_sac_run_and_the_task_count():

@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from metadt_jax.checkpoint import has_checkpoint, load_partial, load_tree, save_tree
-from metadt_jax.errors import CheckpointError
+from metadt_jax.core.checkpoint import has_checkpoint, load_partial, load_tree, save_tree
+from metadt_jax.core.errors import CheckpointError
 
 
 def _tree():

@@ -13,10 +13,10 @@ from jax.experimental.compilation_cache import compilation_cache
 
 import envs
 from experiments.run import main
-from metadt_jax.config import ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.data.dataset import load_dataset
-from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, dataset_path,
-                                 use_concurrent_gpu_schedule)
+from metadt_jax.cache import dataset_path, sac_record_path
+from metadt_jax.pipeline import CONCURRENT_GPU_SCHEDULE, use_concurrent_gpu_schedule
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -89,7 +89,7 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
     """load_trained: the run's own agent, whose evaluation on the run's task list with its
     keys gives the returns of its results.json; a cache without the models says so."""
     from metadt_jax import load_trained
-    from metadt_jax.errors import ConfigError
+    from metadt_jax.core.errors import ConfigError
     _, cache, out, _ = smoke_run
     cfg = resolve("point_robot", "smoke", num_seeds=2)
     trained = load_trained(cfg, cache)
@@ -319,7 +319,7 @@ def test_corrupt_dataset_file(capsys, tmp_path, smoke_run):
 def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, monkeypatch):
     """The policies file (each task's Medium and Expert actor) is all a cache needs: the three
     datasets come back bit-identical, metadata included, without SAC."""
-    from metadt_jax import pipeline
+    from metadt_jax.collect import data_stage
     from metadt_jax.data.dataset import load_dataset
 
     _, cache, _, _ = smoke_run
@@ -329,8 +329,8 @@ def test_datasets_regenerate_from_the_policies_file_alone(tmp_path, smoke_run, m
     def no_sac(*args, **kwargs):
         raise AssertionError("SAC ran although the policies file was there")
 
-    monkeypatch.setattr(pipeline, "train_sac_record", no_sac)
-    pipeline.ensure_datasets(cfg, envs.make("point_robot"), new_cache, progress=False)
+    monkeypatch.setattr(data_stage, "train_sac_record", no_sac)
+    data_stage.ensure_datasets(cfg, envs.make("point_robot"), new_cache, progress=False)
     for t in ("medium", "expert", "mixed"):
         old = load_dataset(dataset_path(cache, cfg, t, POINT_ROBOT))
         new = load_dataset(dataset_path(new_cache, cfg, t, POINT_ROBOT))
@@ -344,13 +344,13 @@ def test_another_medium_rule_trains_no_sac_and_makes_a_fresh_runs_datasets(tmp_p
     """The data stage keeps every scored checkpoint of its SAC run: a run with another Medium
     rule on that cache picks from them without SAC, and its datasets are those a fresh run
     with that rule makes (bit for bit on CPU; SAC's seconds differ)."""
-    from metadt_jax import pipeline
+    from metadt_jax.collect import data_stage
 
     _, cache, _, _ = smoke_run
     default = resolve("point_robot", "smoke")
     cfg = resolve("point_robot", "smoke", overrides={"data": {"medium_checkpoint_steps": [80]}})
-    assert pipeline.sac_record_path(cache, cfg, POINT_ROBOT) == \
-        pipeline.sac_record_path(cache, default, POINT_ROBOT)
+    assert sac_record_path(cache, cfg, POINT_ROBOT) == \
+        sac_record_path(cache, default, POINT_ROBOT)
     reused = str(tmp_path / "reused")
     shutil.copytree(os.path.join(cache, "sac"), os.path.join(reused, "sac"))
 
@@ -358,10 +358,10 @@ def test_another_medium_rule_trains_no_sac_and_makes_a_fresh_runs_datasets(tmp_p
         raise AssertionError("SAC ran although its checkpoints were in the cache")
 
     with monkeypatch.context() as m:
-        m.setattr(pipeline, "train_sac_record", no_sac)
-        pipeline.ensure_datasets(cfg, POINT_ROBOT, reused, progress=False)
+        m.setattr(data_stage, "train_sac_record", no_sac)
+        data_stage.ensure_datasets(cfg, POINT_ROBOT, reused, progress=False)
     fresh = str(tmp_path / "fresh")
-    pipeline.ensure_datasets(cfg, POINT_ROBOT, fresh, progress=False)
+    data_stage.ensure_datasets(cfg, POINT_ROBOT, fresh, progress=False)
     timing = lambda meta: {**meta, "generator": {**meta["generator"], "sac_seconds": 0},
                            "sac": {**meta["sac"], "after_sac_seconds": 0}}
     for t in ("medium", "expert", "mixed"):
@@ -434,7 +434,7 @@ def test_help_and_dry_run(capsys):
     assert main(["--env", "point_robot", "--preset", "paper", "--dry-run"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["meta_dt"]["steps"] == 100000 and cfg["meta_dt"]["seq_len"] == 8
-    # Every MuJoCo env's Medium rule: the original's checkpoint steps (metadt_jax.config).
+    # Every MuJoCo env's Medium rule: the original's checkpoint steps (metadt_jax.configs).
     for env in envs.MJX_ENVS:
         assert main(["--env", env, "--preset", "paper", "--dry-run"]) == 0
         data = json.loads(capsys.readouterr().out)["data"]

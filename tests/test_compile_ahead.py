@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import monitoring
 
-from metadt_jax.compile_ahead import compile_ahead
-from metadt_jax.config import resolve
+from metadt_jax.core.compile_ahead import compile_ahead
+from metadt_jax.configs import resolve
 from metadt_jax.pipeline import run
 
 

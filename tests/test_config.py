@@ -4,8 +4,8 @@ import pytest
 
 import envs
 from envs import UnknownNameError
-from metadt_jax.config import resolve, stage_hash
-from metadt_jax.errors import ConfigError
+from metadt_jax.configs import resolve, stage_hash
+from metadt_jax.core.errors import ConfigError
 
 
 def test_paper_presets_follow_tables_4_and_6():
@@ -125,7 +125,7 @@ def test_stage_hash_changes_with_config():
 def test_the_data_hash_holds_the_simulator_settings():
     """MJX data simulated under other physics or matmul precision never share a cache folder;
     an env without settings (Point-Robot) hashes its configs alone, as before they existed."""
-    from metadt_jax.collect.build_datasets import data_stage_hash
+    from metadt_jax.cache import data_stage_hash
     cfg = resolve("cheetah_vel", "paper")
     hashes = {data_stage_hash(envs.make("cheetah_vel", physics=physics, matmul_precision=p),
                               cfg.sac, cfg.data)

@@ -11,14 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from metadt_jax.baselines import corro
-from metadt_jax.baselines.config import TD_ALGOS
-from metadt_jax.baselines.pipeline import TD_STAGES
-from metadt_jax.baselines.td_agent import (TDBatch, critic_loss, make_td3bc, masked_mean,
-                                           smoothed_target_action, split_features, td3bc_actor_loss,
-                                           td3bc_target, transition_stats)
-from metadt_jax.config import resolve
-from metadt_jax.errors import ConfigError
+from metadt_jax.algos.td import corro
+from metadt_jax.algos.td.stages import TD_STAGES
+from metadt_jax.algos.td.td_agent import (TDBatch, critic_loss, make_td3bc, masked_mean,
+                                          smoothed_target_action, split_features, td3bc_actor_loss,
+                                          td3bc_target, transition_stats)
+from metadt_jax.configs import ALGORITHMS, resolve
+from metadt_jax.core.errors import ConfigError
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -168,7 +167,8 @@ def test_every_stage_trains():
 
 def test_config_stages_and_errors():
     cfg = resolve("point_robot", "smoke", algo="corro", overrides={"td": {"steps": 80}})
-    assert cfg.td.steps == 80 and cfg.csro is None and "corro" in cfg.to_dict()
+    assert cfg.td.steps == 80 and "corro" in cfg.to_dict() and "csro" not in cfg.to_dict()
+    assert [name for name, _ in cfg.own_stages] == ["td", "corro"] and not hasattr(cfg, "csro")
     assert "td" not in resolve("point_robot", "smoke").to_dict()   # DT family unchanged
     with pytest.raises(ConfigError, match="unknown corro field"):
         resolve("point_robot", "smoke", algo="corro", overrides={"corro": {"stepz": 1}})
@@ -182,7 +182,8 @@ def test_config_stages_and_errors():
     with pytest.raises(ConfigError, match="corro.lr must be a finite number; got 'x'"):
         resolve("point_robot", "smoke", algo="corro", overrides={"corro": {"lr": "x"}})
     # Every TD algorithm --algo accepts has the builder of its stages.
-    assert sorted(TD_STAGES.names()) == sorted(TD_ALGOS.names()) == ["corro", "csro"]
+    td_algos = [a for a in ALGORITHMS.names() if ALGORITHMS.get(a).family == "td"]
+    assert sorted(TD_STAGES.names()) == td_algos == ["corro", "csro"]
 
 
 def test_cli_end_to_end_smoke(tmp_path):

@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from metadt_jax.baselines import csro
-from metadt_jax.baselines.networks import Actor
-from metadt_jax.baselines.td_agent import TDPolicy, make_td_evaluator, transition_stats
-from metadt_jax.config import resolve
+from metadt_jax.algos.td import csro
+from metadt_jax.algos.td.networks import Actor
+from metadt_jax.algos.td.td_agent import TDPolicy, make_td_evaluator, transition_stats
+from metadt_jax.configs import resolve
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

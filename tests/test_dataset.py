@@ -7,7 +7,7 @@ import pytest
 
 import envs
 from metadt_jax.data.dataset import (FORMAT_VERSION, load_dataset, make_dataset, save_dataset)
-from metadt_jax.errors import DatasetError
+from metadt_jax.core.errors import DatasetError
 
 
 @pytest.fixture(scope="module")

@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax.config import EvalConfig, MetaDTConfig, WorldModelConfig
+from metadt_jax.configs import EvalConfig, MetaDTConfig, WorldModelConfig
 from metadt_jax.data.sampling import all_contexts
-from metadt_jax.evaluate import PolicyParams, few_shot_score, make_evaluator
-from metadt_jax.train.meta_dt import (DTData, dummy_inputs, main_segment, make_transformer,
-                                      prompt_segment)
-from metadt_jax.train.world_model import make_world_model
+from metadt_jax.algos.common import few_shot_score
+from metadt_jax.algos.meta_dt.evaluate import PolicyParams, make_evaluator
+from metadt_jax.algos.meta_dt.inputs import dummy_inputs, prompt_segment
+from metadt_jax.algos.meta_dt.train_transformer import DTData, main_segment, make_transformer
+from metadt_jax.algos.meta_dt.train_world_model import make_world_model
 
 WM = WorldModelConfig(gru_hidden=8, decoder_hidden=8)
 DT = MetaDTConfig(seq_len=4, prompt_len=2, n_layers=1, d_model=16, mlp_dim=16, dropout=0.0)

@@ -1,4 +1,4 @@
-"""Flat parameter vector (metadt_jax/train/flat.py): layout, round trip, and the same AdamW
+"""Flat parameter vector (metadt_jax/core/flat.py): layout, round trip, and the same AdamW
 steps as on the pytree."""
 import jax
 import jax.numpy as jnp
@@ -6,9 +6,9 @@ import numpy as np
 import optax
 import pytest
 
-from metadt_jax.config import MetaDTConfig
-from metadt_jax.train.flat import FlatTrainState, flat_layout
-from metadt_jax.train.meta_dt import make_optimizer
+from metadt_jax.configs import MetaDTConfig
+from metadt_jax.core.flat import FlatTrainState, flat_layout
+from metadt_jax.algos.meta_dt.train_transformer import make_optimizer
 
 
 def _tree():

@@ -11,7 +11,7 @@ import pytest
 import envs
 from envs.metaworld_env import (PoolFull, WorkerDied, WorkerPool, episode_seed,
                                 worker_failure)
-from metadt_jax.errors import error_line
+from metadt_jax.core.errors import error_line
 from envs.metaworld_worker import HORIZON, make_tasks
 
 STEPS = 25

@@ -8,7 +8,7 @@ import pytest
 import envs
 from metadt_jax.data.dataset import ARRAY_NAMES, make_dataset
 from metadt_jax.data.minari_io import export_minari, import_minari
-from metadt_jax.errors import DatasetError
+from metadt_jax.core.errors import DatasetError
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = r'''
 import json
 import jax, jax.numpy as jnp, numpy as np
-from metadt_jax.config import resolve
-from metadt_jax.errors import ConfigError
-from metadt_jax.parallel import data_parallel
-from metadt_jax.train.meta_dt import DTData, make_meta_dt_train
-from metadt_jax.train.world_model import make_world_model_train
+from metadt_jax.configs import resolve
+from metadt_jax.core.errors import ConfigError
+from metadt_jax.core.parallel import data_parallel
+from metadt_jax.algos.meta_dt.train_transformer import DTData, make_meta_dt_train
+from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
 
 assert len(jax.devices()) == 8
 cfg = resolve("point_robot", "smoke", overrides={"world_model": {"batch_size": 32},

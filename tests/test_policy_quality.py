@@ -7,11 +7,11 @@ import numpy as np
 
 import envs
 from experiments.policy_quality import main, policy_returns
-from metadt_jax.collect.build_datasets import (DatasetPolicies, data_stage_hash,
-                                               save_dataset_policies)
+from metadt_jax.cache import data_stage_hash
+from metadt_jax.collect.build_datasets import DatasetPolicies, save_dataset_policies
 from metadt_jax.collect.rollout import rollout_episodes
 from metadt_jax.collect.sac import Actor, make_policy
-from metadt_jax.config import resolve
+from metadt_jax.configs import resolve
 
 
 def _policies_file(tmp_path):

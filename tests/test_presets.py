@@ -1,7 +1,6 @@
 from envs import ENVS
-from metadt_jax.baselines.config import baseline_presets
-from metadt_jax.config import DATASETS, algo_names, env_presets, resolve
-from metadt_jax.presets import preset_qualifiers, preset_stage_fields
+from metadt_jax.configs import ALGORITHMS, DATASETS, algo_names, env_presets, resolve
+from metadt_jax.configs.presets import preset_qualifiers, preset_stage_fields
 
 
 def test_qualified_keys_apply_after_the_plain_key_for_matching_runs_only():
@@ -21,7 +20,8 @@ def test_every_preset_qualifier_names_a_dataset_or_an_algorithm():
     # A misspelt qualifier ("meta_dt@exprt") would apply to no run, silently.
     known = set(DATASETS) | set(algo_names())
     for env in ENVS.names():
-        for presets in (env_presets(env), baseline_presets(env)):
+        for presets in [env_presets(env)] + [ALGORITHMS.get(a).presets(env)
+                                             for a in algo_names()]:
             for name, preset in presets.items():
                 assert preset_qualifiers(preset) <= known, (env, name, preset_qualifiers(preset))
 

@@ -1,7 +1,7 @@
-"""metadt_jax.progress: a stage's CSV log holds each step once, also after a resume."""
+"""metadt_jax.core.progress: a stage's CSV log holds each step once, also after a resume."""
 import csv
 
-from metadt_jax.progress import Progress
+from metadt_jax.core.progress import Progress
 
 
 def _steps(path):

@@ -2,7 +2,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from metadt_jax.prompt import select_complementary_prompt, select_prompt_start, window_error_sums
+from metadt_jax.algos.meta_dt.prompt import (select_complementary_prompt, select_prompt_start,
+                                             window_error_sums)
 
 
 def test_window_sums_by_hand():

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 import envs
-from metadt_jax import progress, resumable
+from metadt_jax.core import progress, resumable
 from metadt_jax.collect import build_datasets
 from metadt_jax.collect.build_datasets import train_sac
-from metadt_jax.config import DatasetConfig, SACConfig, resolve
-from metadt_jax.pipeline import train_world_models
-from metadt_jax.resumable import LoopOptions, Terminated, run_resumable, save_due
+from metadt_jax.configs import DatasetConfig, SACConfig, resolve
+from metadt_jax.algos.meta_dt.stages import train_world_models
+from metadt_jax.core.resumable import LoopOptions, Terminated, run_resumable, save_due
 
 
 def _interrupt_after(monkeypatch, n_updates):

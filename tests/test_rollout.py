@@ -8,7 +8,7 @@ import envs
 from metadt_jax.collect.rollout import (concat_jobs, episodes_of, make_job_runner, make_jobs,
                                         random_policy, rollout_episodes, run_jobs)
 from metadt_jax.collect.sac import Actor, make_policy
-from metadt_jax.config import resolve
+from metadt_jax.configs import resolve
 
 
 def test_jobs_give_each_request_its_rollout_episodes():

@@ -10,14 +10,15 @@ import envs
 from metadt_jax.collect.build_datasets import (DatasetPolicies, load_dataset_policies,
                                                mix_episodes, save_dataset_policies,
                                                select_medium, tasks_expert_not_above_random,
-                                               train_dataset_policies, train_sac)
+                                               train_sac)
 from metadt_jax.collect.rollout import random_policy, rollout_episodes
-from metadt_jax.collect.sac import (Actor, Buffer, TwinCritic, checkpoint_layout, make_policy,
-                                    make_sac, make_sac_agent, sample_action, stack_twin_critic,
+from metadt_jax.collect.sac import (Actor, Buffer, TwinCritic, make_policy, make_sac,
+                                    make_sac_agent, sample_action, stack_twin_critic,
                                     twin_q_values)
-from metadt_jax.config import SACConfig, resolve
-from metadt_jax.errors import ConfigError, DatasetError, NonFiniteError
-from metadt_jax.resumable import LoopOptions
+from metadt_jax.configs import SACConfig, resolve
+from metadt_jax.configs.stages import checkpoint_layout
+from metadt_jax.core.errors import ConfigError, DatasetError, NonFiniteError
+from metadt_jax.core.resumable import LoopOptions
 
 
 def _reference_sac_update(env, cfg, actor_params, critic_params, target_params, actor_opt,

@@ -6,7 +6,7 @@ import numpy as np
 
 import envs
 from experiments import sac_schedule
-from metadt_jax.config import resolve
+from metadt_jax.configs import resolve
 
 
 def test_default_task_is_the_fastest_training_task():

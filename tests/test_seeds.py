@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from metadt_jax.seeds import seed_program, seed_program_name, side_by_side
+from metadt_jax.core.seeds import seed_program, seed_program_name, side_by_side
 
 
 def _sgd_run(state, data, n):

@@ -5,10 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from metadt_jax.config import MetaDTConfig
+from metadt_jax.configs import MetaDTConfig
 from metadt_jax.models.transformer import (Dropout, MetaDecisionTransformer, Segment,
-                                          attention_mask, interleave)
-from metadt_jax.train.meta_dt import dummy_inputs, masked_action_mse
+                                           attention_mask, interleave)
+from metadt_jax.algos.meta_dt.inputs import dummy_inputs
+from metadt_jax.algos.meta_dt.train_transformer import masked_action_mse
 
 OBS, ACT, LATENT, T = 3, 2, 4, 20
 TINY = MetaDTConfig(seq_len=4, prompt_len=2, n_layers=2, d_model=16, mlp_dim=32, dropout=0.0)

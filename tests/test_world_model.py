@@ -4,10 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from metadt_jax.config import WorldModelConfig
+from metadt_jax.configs import WorldModelConfig
 from metadt_jax.data.sampling import all_contexts
 from metadt_jax.models.world_model import Prediction, prediction_error
-from metadt_jax.train.world_model import make_world_model_train
+from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
 
 CFG = WorldModelConfig(gru_hidden=16, decoder_hidden=32, batch_size=64, steps=200,
                        valid_every=100, lr=3e-3)

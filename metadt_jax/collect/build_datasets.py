@@ -19,7 +19,7 @@ import io
 import json
 import time
 import zipfile
-from typing import Any, Dict, NamedTuple, Optional
+from typing import Any, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,23 +27,18 @@ import numpy as np
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from envs.base import Env, TaskSplit
-from metadt_jax.checkpoint import remove
+from metadt_jax.core.checkpoint import remove
 from metadt_jax.collect.rollout import (EpisodeJobs, concat_jobs, episodes_of, make_job_runner,
                                         make_jobs, run_jobs)
-from metadt_jax.collect.sac import Actor, checkpoint_layout, make_policy, make_sac
-from metadt_jax.compile_ahead import compile_ahead
-from metadt_jax.config import DatasetConfig, SACConfig, stage_hash
+from metadt_jax.collect.sac import Actor, make_policy, make_sac
+from metadt_jax.configs.stages import checkpoint_layout
+from metadt_jax.core.compile_ahead import compile_ahead
+from metadt_jax.cache import data_stage_hash, sac_stage_hash
+from metadt_jax.configs import DatasetConfig, SACConfig
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
-from metadt_jax.errors import DatasetError, NonFiniteError
-from metadt_jax.io import atomic_path
-from metadt_jax.resumable import LoopOptions, run_resumable
-
-
-def data_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
-    """The data stage's output hash: its configs and the env's simulator settings (an env
-    without any, such as Point-Robot, hashes its configs alone)."""
-    settings = env.simulator_settings()
-    return stage_hash(sac_cfg, data_cfg, *([settings] if settings else []))
+from metadt_jax.core.errors import DatasetError, NonFiniteError
+from metadt_jax.core.io import atomic_path
+from metadt_jax.core.resumable import LoopOptions, run_resumable
 
 
 def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOptions()):
@@ -104,8 +99,7 @@ def _max_episodes_per_call() -> int:
 def _episode_program(env: Env, cfg: SACConfig, actions: str):
     """One compiled rollout program per (env, SAC actor, action mode), kept across calls: the
     checkpoint scores, the random policy's returns and the datasets all run through it, so
-    that the data stage compiles one MJX rollout instead of three (20-25 s each on an H100,
-    experiments/results/bench_h100)."""
+    that the data stage compiles one MJX rollout instead of three (docs/performance.md)."""
     return make_job_runner(env, make_policy(env, cfg, actions))
 
 
@@ -308,15 +302,6 @@ class SACRecord(NamedTuple):
     it (`select_dataset_policies`), so a new rule costs no SAC run."""
     checkpoints: dict
     summary: dict
-
-
-def sac_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
-    """The hash of a SAC run and its checkpoint scores: the SAC config, the data seed (the keys
-    of SAC and of the scores), how the scores act, and the env's simulator settings; not the
-    Medium rule or the datasets' sizes, which only choose from and roll out of its checkpoints."""
-    settings = env.simulator_settings()
-    scored = {"seed": data_cfg.seed, "rollout_actions": data_cfg.rollout_actions}
-    return stage_hash(sac_cfg, scored, *([settings] if settings else []))
 
 
 def train_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,

@@ -12,8 +12,8 @@ import optax
 from flax import struct
 
 from envs.base import Env
-from metadt_jax.config import ROLLOUT_ACTIONS, SACConfig
-from metadt_jax.train.flat import FlatLayout, flat_layout
+from metadt_jax.configs.stages import ROLLOUT_ACTIONS, SACConfig, checkpoint_layout
+from metadt_jax.core.flat import FlatLayout, flat_layout
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -100,7 +100,7 @@ def twin_q_values(stacked: dict, obs, action) -> jax.Array:
 
 
 class Agent(struct.PyTreeNode):
-    """One task's SAC state. The actor and both critics are flat [P] vectors (train/flat.py),
+    """One task's SAC state. The actor and both critics are flat [P] vectors (core/flat.py),
     so that each Adam step and the target update are one element-wise fusion, not one or
     more kernels per parameter array. XLA:CPU compiles the update of 50 Cheetah-Vel agents to
     110 fusions (in its entry computation) and 30 matrix products this way, against 189 and 45
@@ -118,28 +118,6 @@ class Agent(struct.PyTreeNode):
     def actor_params(self):
         """The actor's variables as Actor.apply takes them (leading axes kept)."""
         return self.actor_layout.unravel(self.actor)
-
-
-class CheckpointLayout(NamedTuple):
-    """Where actor checkpoints fall relative to the lock-step episode rounds (one round =
-    envs_per_task episodes = envs_per_task x horizon env steps of a task): either every
-    `rounds_per_checkpoint` whole rounds, or `per_round` times inside each round (when
-    save_every is shorter than a round, e.g. 2,000 steps with 50 envs of 200 steps)."""
-    rounds_per_checkpoint: int   # 0 when checkpoints fall inside rounds
-    per_round: int               # checkpoints per round (1 when rounds_per_checkpoint > 0)
-
-
-def checkpoint_layout(cfg: SACConfig, horizon: int) -> CheckpointLayout:
-    """Raises ValueError unless save_every is a multiple of envs_per_task whose iterations
-    (save_every / envs_per_task) divide, or are a multiple of, the horizon."""
-    iterations, rest = divmod(cfg.save_every, cfg.envs_per_task)
-    if rest == 0 and iterations % horizon == 0:
-        return CheckpointLayout(iterations // horizon, 1)
-    if rest == 0 and horizon % iterations == 0:
-        return CheckpointLayout(0, horizon // iterations)
-    raise ValueError(f"sac.save_every must be sac.envs_per_task ({cfg.envs_per_task}) x a "
-                     f"divisor or multiple of the episode length ({horizon}); got "
-                     f"{cfg.save_every}")
 
 
 def make_sac_agent(env: Env, cfg: SACConfig):

@@ -22,8 +22,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from metadt_jax.errors import DatasetError
-from metadt_jax.io import atomic_path
+from metadt_jax.core.errors import DatasetError
+from metadt_jax.core.io import atomic_path
 
 FORMAT_VERSION = 1
 ARRAY_NAMES = ("observations", "actions", "rewards", "next_observations", "terminals")
@@ -85,8 +85,7 @@ def make_dataset(arrays: Dict[str, np.ndarray], *, env, dataset_type: str, split
 def save_dataset(path: str, dataset: OfflineDataset) -> None:
     """Writes the archive atomically: under `path` there is either the old file or the new.
     Stored, not deflated: Cheetah-Vel MJX trajectories deflate only to 0.89-0.92 of their size,
-    at about 30 MB/s on one core of a 2-core CPU, so a 172 MB dataset took about 6 s to write
-    against 0.3 s stored."""
+    and deflating costs twenty times the write (docs/performance.md)."""
     with atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
             for name in ARRAY_NAMES:

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from metadt_jax.data.dataset import ARRAY_NAMES, DTYPES, OfflineDataset, validate_dataset
-from metadt_jax.errors import DatasetError
+from metadt_jax.core.errors import DatasetError
 
 METADATA_KEY = "metadt_jax"
 

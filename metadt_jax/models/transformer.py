@@ -16,7 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from metadt_jax.config import MetaDTConfig
+from metadt_jax.configs import MetaDTConfig
 
 _MASKED = -1e9   # finite, so a query row with every key masked (padding) gives no NaN
 

@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from metadt_jax.config import WorldModelConfig
+from metadt_jax.configs import WorldModelConfig
 from metadt_jax.data.sampling import Context
 
 

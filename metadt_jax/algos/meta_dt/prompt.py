@@ -1,0 +1,53 @@
+"""Complementary prompt (paper Sec. 4.2, Eq. 4, Algorithm 3): of all k-step windows of a demo
+trajectory, take the one on which the pretrained world model errs most.
+
+The paper writes the window sum as t = j .. j+k (k+1 terms) for a k-step prompt; we sum the k
+steps the prompt holds, t = j .. j+k-1.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from metadt_jax.configs import MetaDTConfig, WorldModelConfig
+from metadt_jax.data.sampling import all_contexts
+from metadt_jax.models.world_model import WorldModel, prediction_error
+
+
+def window_error_sums(errors: jax.Array, k: int) -> jax.Array:
+    """errors [..., T] -> sums over every k-step window [..., T - k + 1] (entry j: t = j..j+k-1)."""
+    csum = jnp.cumsum(errors, -1)
+    csum = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum], -1)
+    return csum[..., k:] - csum[..., :-k]
+
+
+def select_complementary_prompt(window_sums: jax.Array) -> jax.Array:
+    """Start j of the window with the largest world-model error (paper Eq. 4): argmax."""
+    return jnp.argmax(window_sums, -1)
+
+
+def select_prompt_start(window_sums: jax.Array, key: jax.Array, selection: str) -> jax.Array:
+    """Start of the prompt window of one trajectory ([T - k + 1] sums) by the configured rule:
+    "argmax" (paper), "proportional" (original code: probability proportional to the error),
+    "random" (uniform: the w/o_com ablation)."""
+    if selection == "argmax":
+        return select_complementary_prompt(window_sums)
+    if selection == "proportional":
+        return jax.random.categorical(key, jnp.log(jnp.maximum(window_sums, 1e-12)))
+    return jax.random.randint(key, (), 0, window_sums.shape[-1])
+
+
+def trajectory_errors(wm: WorldModel, wm_params, wm_cfg: WorldModelConfig, obs, actions,
+                      rewards, next_obs) -> jax.Array:
+    """World-model error of every step of one trajectory ([T, ...] arrays) -> [T], with z_t
+    from the trajectory's own h-step contexts."""
+    ctx = all_contexts(obs, actions, rewards, next_obs, wm_cfg.context_horizon)
+    pred = wm.apply(wm_params, ctx, obs, actions, next_obs)
+    return prediction_error(wm_cfg, pred, rewards, next_obs)
+
+
+def prompt_window_sums(wm, wm_params, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig, obs,
+                       actions, rewards, next_obs) -> jax.Array:
+    """Window error sums of one trajectory: [T - k + 1]."""
+    errors = trajectory_errors(wm, wm_params, wm_cfg, obs, actions, rewards, next_obs)
+    return window_error_sums(errors, dt_cfg.prompt_len)

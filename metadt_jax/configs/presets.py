@@ -1,0 +1,222 @@
+"""Per-env presets of the stages every run carries, from the paper's tables ("paper"), sized
+for a 2-core CPU ("default") or for seconds ("smoke"), and how a preset's stage keys apply to
+one run.
+
+A preset maps stage -> field values. A key "stage@qualifier" holds values for the runs whose
+dataset type or algorithm is that qualifier only (paper Table 6 trains Meta-DT longer on the
+Expert and Mixed data; CORRO and CSRO's originals use other critic steps and discounts). An
+algorithm's own stages have their presets beside it (`configs.algorithms`)."""
+from __future__ import annotations
+
+from typing import Any, Dict, Iterable, Tuple
+
+from envs.registry import Registry
+from metadt_jax.core.errors import ConfigError
+
+
+def preset_stage_fields(preset: Dict[str, Dict[str, Any]],
+                        qualifiers: Iterable[str]) -> Dict[str, Dict[str, Any]]:
+    """stage -> fields of one run: the plain "stage" key's values, updated by those of every
+    "stage@q" key whose q is one of the run's `qualifiers` (e.g. its dataset and algorithm)."""
+    qualifiers = set(qualifiers)
+    fields: Dict[str, Dict[str, Any]] = {k: dict(v) for k, v in preset.items() if "@" not in k}
+    for key, values in preset.items():
+        stage, _, only_for = key.partition("@")
+        if only_for in qualifiers:
+            fields.setdefault(stage, {}).update(values)
+    return fields
+
+
+def preset_qualifiers(preset: Dict[str, Dict[str, Any]]) -> set:
+    """The qualifiers a preset's keys name ({"expert", "corro", ...}), for checking them."""
+    return {key.partition("@")[2] for key in preset if "@" in key}
+
+
+# Presets: per env, stage -> field overrides. "paper" follows the paper's Tables 4 and 6; the
+# default fits a 2-core CPU in minutes; "smoke" runs the whole pipeline in seconds. A key
+# "stage@expert" holds values for the Expert data only (`preset_stage_fields`): Table 6 trains
+# Meta-DT longer, and on Cheetah-Dir with another learning rate, on the Expert and Mixed data.
+PRESETS = Registry("preset")
+_ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
+    "point_robot": {
+        "paper": {
+            "sac": dict(total_steps=2000, warmup_steps=100, save_every=40),
+            "world_model": dict(steps=50000, valid_every=2500),
+            "meta_dt": dict(seq_len=8, prompt_len=3, lr=1e-4, steps=100000),
+            "meta_dt@expert": dict(steps=300000),
+            "meta_dt@mixed": dict(steps=300000),
+        },
+        "default": {
+            "sac": dict(total_steps=2000, warmup_steps=100, save_every=40, hidden=64,
+                        batch_size=64),
+            "world_model": dict(steps=4000, valid_every=500, batch_size=512, lr=3e-3),
+            "meta_dt": dict(seq_len=8, prompt_len=3, lr=3e-4, steps=5000, warmup_steps=1000,
+                            d_model=64, mlp_dim=256, batch_size=64, log_every=250),
+        },
+        "smoke": {
+            "sac": dict(total_steps=400, warmup_steps=100, save_every=40, hidden=32,
+                        batch_size=32, score_episodes=2),
+            "data": dict(episodes_per_task=10),
+            "world_model": dict(steps=200, valid_every=100, gru_hidden=32, decoder_hidden=32,
+                                batch_size=32),
+            "meta_dt": dict(seq_len=4, prompt_len=2, steps=100, warmup_steps=10, d_model=32,
+                            mlp_dim=64, n_layers=1, batch_size=32, log_every=50),
+            "eval": dict(zero_shot_episodes=2, few_shot_episodes=2, train_tasks_evaluated=2),
+        },
+    },
+}
+
+
+# The original's dataset rollouts (get_datasets.py) act on the SAC policy's mode tanh(mean) on
+# the MuJoCo and Meta-World envs and sample it on Point-Robot only; the paper says neither, and
+# its figures come from those data. Every preset of an env generates its data the same way.
+_MODE_ACTIONS = dict(rollout_actions="deterministic")
+
+# Shared by the MuJoCo and Meta-World presets (K = 20, k = 5 as in the paper, small width).
+_CPU_TRANSFORMER = dict(seq_len=20, prompt_len=5, lr=3e-4, steps=1000, warmup_steps=200,
+                        d_model=64, mlp_dim=256, batch_size=32, log_every=250)
+_SMOKE_LEARNERS = {
+    "world_model": dict(steps=100, valid_every=50, gru_hidden=32, decoder_hidden=32,
+                        batch_size=32),
+    "meta_dt": dict(seq_len=4, prompt_len=2, steps=50, warmup_steps=10, d_model=32, mlp_dim=64,
+                    n_layers=1, batch_size=16, log_every=25),
+    "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=1),
+}
+
+
+# The original's Medium checkpoints, in env steps (NJU-RL/Meta-DT d568100, get_datasets.py):
+# the checkpoint of every task, or of each task id in turn, its data were rolled out of. The
+# paper presets take these, not the paper's 1/3-1/2 rule: the paper's figures were made on
+# such data. Our SAC makes one update per env step as the original's does, so a step count
+# names the same training budget; measured on Cheetah-Vel (README, deviations): the 60k
+# checkpoints score 0.70 on the random-to-expert scale of our runs (the 1/3-1/2 rule: 0.43),
+# and Meta-DT trained on them reaches the paper's figure. `datasets-only` reports the
+# normalised score the rule gives on every env; `--set data.medium_checkpoint_steps=[]` is the
+# paper's rule, and a new rule re-rolls the datasets from the kept SAC checkpoints.
+ORIGINAL_MEDIUM_STEPS = {
+    "cheetah_vel": (60000,),                          # :95, every task
+    # :97, by direction (our tasks alternate +1, -1 as the original's do). That line loads the
+    # Cheetah-Vel config (:48), so the released Cheetah-Dir data were not made by it verbatim.
+    "cheetah_dir": (80000, 40000, 80000, 40000),
+    "ant_dir": (                                      # :99-105, per task id
+        120000, 130000, 110000, 130000, 160000, 140000, 140000, 130000, 120000, 120000,
+        100000, 100000, 120000, 120000, 120000, 100000, 110000, 110000, 120000, 110000,
+        110000, 120000, 130000, 130000, 130000, 120000, 110000, 110000, 120000, 140000,
+        120000, 120000, 120000, 140000, 100000, 130000, 110000, 120000, 130000, 130000,
+        110000, 130000, 150000, 110000, 140000, 110000, 120000, 130000, 120000, 120000),
+    "hopper_param": (                                 # :107-113, per task id
+        60000, 70000, 70000, 70000, 40000, 50000, 60000, 80000, 110000, 80000,
+        180000, 150000, 80000, 60000, 60000, 130000, 60000, 50000, 70000, 150000,
+        200000, 100000, 130000, 150000, 70000, 100000, 50000, 100000, 100000, 150000,
+        60000, 70000, 100000, 50000, 70000, 40000, 60000, 60000, 80000, 60000,
+        110000, 50000, 70000, 80000, 70000, 100000, 100000, 70000, 250000, 70000),
+    "walker_param": (                                 # :115-121, per task id
+        220000, 220000, 200000, 240000, 240000, 140000, 160000, 200000, 240000, 200000,
+        140000, 260000, 120000, 240000, 200000, 160000, 160000, 160000, 200000, 140000,
+        300000, 240000, 200000, 240000, 200000, 180000, 180000, 200000, 240000, 200000,
+        160000, 220000, 180000, 200000, 240000, 260000, 200000, 170000, 240000, 320000,
+        160000, 200000, 240000, 260000, 200000, 160000, 160000, 140000, 240000, 220000),
+    "reach": (                                        # :123-126, per task id
+        23000, 23000, 8000, 23000, 35000, 12000, 6000, 13000, 11000, 10000,
+        8000, 14000, 7000, 11000, 10000, 10000, 21000, 6000, 36000, 17000),
+}
+# The OOD split has no list of its own: Ant-Dir's (same env and SAC), by task id.
+ORIGINAL_MEDIUM_STEPS["ant_dir_ood"] = ORIGINAL_MEDIUM_STEPS["ant_dir"]
+
+
+def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
+                    other_dt_steps: int, medium_steps: Tuple[int, ...]
+                    ) -> Dict[str, Dict[str, dict]]:
+    """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
+    and Mixed) and the original's Medium checkpoints; default = a few CPU minutes (weak data,
+    for trying the pipeline; the paper's Medium rule); smoke = seconds plus MJX compile time."""
+    other_data = dict(lr=other_lr, steps=other_dt_steps)
+    return {
+        "paper": {
+            # Table 4's steps and warm-up per task; 50 envs per task in lock step with 50
+            # updates after each step of them: one update per env step, as in the paper
+            # (README: SAC schedule; half of that left the Cheetah-Vel 2.75 m/s expert at
+            # -107.7 instead of -97.4). Checkpoints every 2k steps, not Table 4's 10k: in an
+            # H100 Cheetah-Vel run at 10k, the Medium range fell between checkpoints on many
+            # tasks (17 of 50 took the first checkpoint).
+            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
+                        envs_per_task=50, updates_per_iteration=50),
+            "data": dict(medium_checkpoint_steps=medium_steps, **_MODE_ACTIONS),
+            "world_model": dict(steps=50000, valid_every=2500),
+            # Mixed precision (float32 parameters, softmax and residual stream): these runs are
+            # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps,
+                            compute_dtype="bfloat16"),
+            "meta_dt@expert": other_data,
+            "meta_dt@mixed": other_data,
+        },
+        "default": {
+            "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
+                        batch_size=64, score_episodes=2, random_episodes=4),
+            "data": dict(episodes_per_task=10, **_MODE_ACTIONS),
+            "world_model": dict(steps=2000, valid_every=500, batch_size=256),
+            "meta_dt": _CPU_TRANSFORMER,
+            "eval": dict(zero_shot_episodes=2, few_shot_episodes=3, train_tasks_evaluated=2),
+        },
+        "smoke": {
+            "sac": dict(total_steps=400, warmup_steps=200, save_every=200, hidden=32,
+                        batch_size=32, score_episodes=1, random_episodes=1),
+            "data": dict(episodes_per_task=4, **_MODE_ACTIONS),
+            **_SMOKE_LEARNERS,
+        },
+    }
+
+
+# (SAC warm-up steps, Meta-DT learning rate and steps on Medium, the same on Expert and
+# Mixed): paper Tables 4 and 6.
+for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
+                    "cheetah_dir": (10000, 6e-6, 100000, 5e-5, 300000),
+                    "ant_dir": (2000, 5e-5, 500000, 5e-5, 500000),
+                    "ant_dir_ood": (2000, 5e-5, 500000, 5e-5, 500000),
+                    "hopper_param": (10000, 5e-5, 100000, 5e-5, 100000),
+                    "walker_param": (2000, 5e-5, 100000, 5e-5, 100000)}.items():
+    _ENV_PRESETS[_env] = _mujoco_presets(*_args, ORIGINAL_MEDIUM_STEPS[_env])
+
+
+def _metaworld_presets(lr: float, medium_steps: Tuple[int, ...]) -> Dict[str, Dict[str, dict]]:
+    """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task; the original's
+    Medium checkpoints where its code has them, Reach, else the paper's rule); default and
+    smoke shrink everything for a CPU (each step is a host call into a CPU simulator)."""
+    return {
+        "paper": {
+            "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000),
+            "data": dict(episodes_per_task=300, medium_checkpoint_steps=medium_steps,
+                         **_MODE_ACTIONS),
+            "world_model": dict(steps=50000, valid_every=2500),
+            "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=500000),
+        },
+        "default": {
+            "sac": dict(total_steps=4000, warmup_steps=1000, save_every=1000, hidden=64,
+                        batch_size=64, score_episodes=1, random_episodes=2),
+            "data": dict(episodes_per_task=6, **_MODE_ACTIONS),
+            "world_model": dict(steps=1000, valid_every=500, batch_size=256),
+            "meta_dt": _CPU_TRANSFORMER,
+            "eval": dict(zero_shot_episodes=1, few_shot_episodes=2, train_tasks_evaluated=2),
+        },
+        "smoke": {
+            "sac": dict(total_steps=1000, warmup_steps=500, save_every=500, hidden=32,
+                        batch_size=32, score_episodes=1, random_episodes=1),
+            "data": dict(episodes_per_task=2, **_MODE_ACTIONS),
+            **_SMOKE_LEARNERS,
+        },
+    }
+
+
+# Meta-DT learning rate per Meta-World env (paper Table 7).
+for _env, _lr in {"reach": 1e-7, "sweep": 1e-6, "door_lock": 1e-6}.items():
+    _ENV_PRESETS[_env] = _metaworld_presets(_lr, ORIGINAL_MEDIUM_STEPS.get(_env, ()))
+for _name in ("paper", "default", "smoke"):
+    PRESETS.register(_name, _name)
+
+
+def env_presets(env: str) -> Dict[str, Dict[str, Dict[str, Any]]]:
+    """preset name -> stage -> fields of the shared stages (`configs.SHARED_STAGES`) on `env`."""
+    if env not in _ENV_PRESETS:
+        raise ConfigError(f"env {env!r} has no presets yet; envs with presets: "
+                          f"{', '.join(sorted(_ENV_PRESETS))}")
+    return _ENV_PRESETS[env]

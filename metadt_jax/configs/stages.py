@@ -1,0 +1,168 @@
+"""The stages' typed, frozen configs (one dataclass per stage that every run carries), the
+names a run chooses among, and the arithmetic of SAC's checkpoint layout."""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Per-task SAC (paper Table 4)."""
+    total_steps: int = 2000
+    warmup_steps: int = 100        # uniform-random actions before the first update
+    save_every: int = 40           # checkpoint frequency (env steps per task)
+    # Envs per task stepped in lock step, and gradient updates after each step of them
+    # (paper: 1 and 1). total_steps counts env steps per task over all its envs.
+    envs_per_task: int = 1
+    updates_per_iteration: int = 1
+    hidden: int = 128
+    batch_size: int = 256
+    lr: float = 3e-4
+    tau: float = 0.005
+    gamma: float = 0.99
+    alpha: float = 0.2             # fixed entropy coefficient
+    score_episodes: int = 10       # episodes scoring each checkpoint
+    random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
+
+
+ROLLOUT_ACTIONS = ("stochastic", "deterministic")
+
+# A field with this metadata key set is left out of `stage_hash` while it holds its default, so
+# that adding it (its default reproducing what the code did before) keeps the hashes, and so the
+# saved outputs, of every existing config.
+HASH_OMITS_DEFAULT = "hash_omits_default"
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    episodes_per_task: int = 100
+    # The Medium rule. With `medium_checkpoint_steps` empty: per task, the checkpoint whose
+    # normalised return (R - R_random) / (R_expert - R_random) is nearest the middle of
+    # [medium_low, medium_high], in range first (the paper's "one-third to one-half score of an
+    # expert policy", App. B; low = high asks for that one normalised score). Otherwise the
+    # checkpoint at these env steps: one step for every task, or one per task (task ids
+    # 0..n-1), as the original's get_datasets.py fixes them per env (the paper presets).
+    medium_low: float = 1 / 3
+    medium_high: float = 1 / 2
+    medium_checkpoint_steps: Tuple[int, ...] = dataclasses.field(
+        default=(), metadata={HASH_OMITS_DEFAULT: True})
+    mixed_expert_fraction: float = 0.3
+    # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
+    # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
+    # original's MuJoCo and Meta-World data, and their presets here; with the fixed entropy
+    # ratio 0.2 of Table 4, sampling costs Cheetah-Vel experts ~30 return).
+    rollout_actions: str = "stochastic"
+    seed: int = 0                  # seed of SAC and of the rollouts
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """Context-aware world model (paper Sec. 4.1, App. D)."""
+    context_horizon: int = 4       # h
+    input_embed_dim: int = 16      # Linear -> 16 per input of the context encoder
+    gru_hidden: int = 128
+    latent_dim: int = 16           # dim of z
+    decoder_hidden: int = 128
+    decoder_layers: int = 2
+    decoders: str = "both"         # paper: both; original: one per env ("reward"|"transition")
+    reward_uses_next_state: bool = True   # App. D and original: R(s, a, s', z)
+    # Standardise states and rewards inside the model with training-task statistics (the
+    # paper does not say; the original feeds raw values: False).
+    normalize: bool = True
+    lr: float = 1e-3
+    batch_size: int = 128
+    steps: int = 20000
+    grad_clip: float = 1.0
+    valid_every: int = 1000        # model selection on held-out episodes of TRAINING tasks
+    valid_fraction: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaDTConfig:
+    """Causal transformer and its training (paper Sec. 4.3, App. D, Table 6)."""
+    seq_len: int = 8               # K
+    prompt_len: int = 3            # k
+    n_layers: int = 3
+    n_heads: int = 1
+    d_model: int = 128
+    mlp_dim: int = 512
+    dropout: float = 0.1
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 10000
+    grad_clip: float = 0.25
+    batch_size: int = 128
+    steps: int = 100000
+    use_context: bool = True       # z tokens from the frozen context encoder
+    use_prompt: bool = True        # 3-token-per-step prompt prefix
+    z_layout: str = "token"        # paper: own z token (3k + 4K tokens); original: "fused"
+    prompt_selection: str = "argmax"   # paper: argmax; original: "proportional"; "random" = w/o_com
+    demo_trajectories: int = 5     # top-return trajectories per training task form D_demo
+    # Where test-time prompts come from: the agent's own episodes (Meta-DT, Alg. 4) or the
+    # test task's expert demonstrations (Prompt-DT's protocol; few-shot only).
+    prompt_source: str = "own_rollouts"
+    # The return slot of each step: return-to-go (DT) or Generalized DT's normalised histogram
+    # of future rewards over `histogram_bins` bins of the training-task reward range.
+    return_token: str = "rtg"
+    histogram_bins: int = 30
+    prompt_dropout: float = 0.2    # fraction of training samples without prompt (for zero-shot)
+    no_prompt_steps: int = 0       # original: the first 20k steps train without a prompt
+    compute_dtype: str = "float32"  # "bfloat16": mixed-precision blocks (float32 params)
+    log_every: int = 1000
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    zero_shot_episodes: int = 5    # independent episodes per test task
+    few_shot_episodes: int = 5     # sequential episodes per test task (first one has no prompt)
+    # Few-shot D_demo (Alg. 4): each step's prompt trajectory is drawn from the agent's
+    # `prompt_top_episodes` highest-return finished episodes in the task, as training draws
+    # it from the data's top few (Alg. 2 line 2) and the original's evaluation from its top 3
+    # (train_meta_dt.py:411); 0 = every finished episode (the paper's pseudo-code).
+    prompt_top_episodes: int = 1
+    target_return: str = "train_task_best_mean"   # G*, from training tasks only
+    train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
+    eval_every: int = 0            # test return (both modes) every N training steps; 0 = end only
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitConfig:
+    """Which of the benchmark's training tasks the models learn from (the paper's study of
+    15 / 30 / 45 training tasks); test tasks are always the held-out ones."""
+    train_tasks: int = 0           # the first N training tasks; 0 = all
+
+
+MODES = ("zero_shot", "few_shot")
+DATASETS = ("medium", "expert", "mixed")
+CHOICES = {
+    "decoders": ("both", "reward", "transition"),
+    "z_layout": ("token", "fused"),
+    "prompt_selection": ("argmax", "proportional", "random"),
+    "prompt_source": ("own_rollouts", "expert_demos"),
+    "return_token": ("rtg", "histogram"),
+    "compute_dtype": ("float32", "bfloat16"),
+    "target_return": ("train_task_best_mean", "train_task_best_max"),
+}
+
+
+class CheckpointLayout(NamedTuple):
+    """Where actor checkpoints fall relative to the lock-step episode rounds (one round =
+    envs_per_task episodes = envs_per_task x horizon env steps of a task): either every
+    `rounds_per_checkpoint` whole rounds, or `per_round` times inside each round (when
+    save_every is shorter than a round, e.g. 2,000 steps with 50 envs of 200 steps)."""
+    rounds_per_checkpoint: int   # 0 when checkpoints fall inside rounds
+    per_round: int               # checkpoints per round (1 when rounds_per_checkpoint > 0)
+
+
+def checkpoint_layout(cfg: SACConfig, horizon: int) -> CheckpointLayout:
+    """Raises ValueError unless save_every is a multiple of envs_per_task whose iterations
+    (save_every / envs_per_task) divide, or are a multiple of, the horizon."""
+    iterations, rest = divmod(cfg.save_every, cfg.envs_per_task)
+    if rest == 0 and iterations % horizon == 0:
+        return CheckpointLayout(iterations // horizon, 1)
+    if rest == 0 and horizon % iterations == 0:
+        return CheckpointLayout(0, horizon // iterations)
+    raise ValueError(f"sac.save_every must be sac.envs_per_task ({cfg.envs_per_task}) x a "
+                     f"divisor or multiple of the episode length ({horizon}); got "
+                     f"{cfg.save_every}")
