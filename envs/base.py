@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 from typing import Any, Callable, Optional
 
 import jax
@@ -100,6 +101,28 @@ class Env(abc.ABC):
     def step(self, state: State, action: jax.Array) -> State:
         ...
 
+    @functools.cached_property
+    def _task_template(self):
+        """One task as `sample_tasks` draws it: (its tree structure, its leaves' shapes)."""
+        batch = jax.eval_shape(lambda: self.sample_tasks(jax.random.key(0), 1))
+        return jax.tree.structure(batch), [x.shape[1:] for x in jax.tree.leaves(batch)]
+
+    def check_task(self, task: Any) -> None:
+        """Raises ValueError unless `task` is one task of this env, the pytree of one draw of
+        `sample_tasks` (shapes are static, so inside jit this costs nothing)."""
+        structure, shapes = self._task_template
+        if jax.tree.structure(task) != structure or \
+                [np.shape(x) for x in jax.tree.leaves(task)] != shapes:
+            raise ValueError(f"task must be one {self.name} task, shaped "
+                             f"{_shape_text(structure.unflatten(shapes))}; got "
+                             f"{_shape_text(jax.tree.map(np.shape, task))}")
+
+    def check_action(self, action: Any) -> None:
+        """Raises ValueError unless `action` is one action: shape (act_dim,)."""
+        if np.shape(action) != (self.act_dim,):
+            raise ValueError(f"action must have shape ({self.act_dim},) for {self.name}; got "
+                             f"{np.shape(action)}")
+
     def simulator_settings(self) -> dict:
         """Constructor settings that change the simulated dynamics (none here). The data stage
         hashes them with its configs, so a cache never serves data simulated otherwise."""
@@ -114,6 +137,18 @@ class Env(abc.ABC):
     def random_action(self, key: jax.Array) -> jax.Array:
         return jax.random.uniform(key, (self.act_dim,), minval=-self.action_high,
                                   maxval=self.action_high)
+
+
+def check_task_count(n: Any) -> int:
+    """`sample_tasks`' n: an integer >= 0 (ValueError naming it otherwise)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"n (the number of tasks) must be an integer >= 0; got {n!r}")
+    return int(n)
+
+
+def _shape_text(shapes: Any) -> str:
+    """A task's leaves' shapes in words, e.g. {'goal': (2,)}."""
+    return str(jax.tree.map(tuple, shapes, is_leaf=lambda x: isinstance(x, tuple)))
 
 
 def clip_action(action: jax.Array, high: float) -> jax.Array:

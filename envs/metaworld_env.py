@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit, check_task_count
 
 from envs.metaworld_worker import ACT_DIM, HORIZON, N_TEST, N_TRAIN, OBS_DIM
 
@@ -245,7 +245,7 @@ class MetaWorldEnv(Env):
 
     def sample_tasks(self, key, n):
         del key   # Meta-World's own sampler fixed them (module docstring)
-        if n > N_TRAIN + N_TEST:
+        if check_task_count(n) > N_TRAIN + N_TEST:
             raise ValueError(f"{self.name} has {N_TRAIN + N_TEST} tasks; asked for {n}")
         return {"task_id": jnp.arange(n, dtype=jnp.int32)}
 
@@ -266,6 +266,7 @@ class MetaWorldEnv(Env):
         return obs.reshape(shape + (OBS_DIM,)), rewards.reshape(shape)
 
     def reset(self, key, task):
+        self.check_task(task)
         seed = episode_seed(key)
         slot, obs = jax.pure_callback(
             self._host_reset, (jax.ShapeDtypeStruct((), jnp.int32),
@@ -275,6 +276,7 @@ class MetaWorldEnv(Env):
                      t=jnp.zeros((), jnp.int32), physics={"slot": slot}, task=task)
 
     def step(self, state, action):
+        self.check_action(action)
         action = jnp.clip(action, -self.action_high, self.action_high)
         obs, reward = jax.pure_callback(
             self._host_step, (jax.ShapeDtypeStruct((OBS_DIM,), jnp.float32),

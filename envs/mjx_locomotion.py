@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit, on_cpu
+from envs.base import TASK_SPLIT_SEED, Env, State, TaskSplit, check_task_count, on_cpu
 
 
 def gym_model_path(name: str) -> str:
@@ -96,10 +96,12 @@ class MJXLocomotion(Env):
         return self.mjx_model
 
     def reset(self, key, task):
+        self.check_task(task)
         with jax.default_matmul_precision(self.matmul_precision):
             return self._reset(key, task)
 
     def step(self, state, action):
+        self.check_action(action)
         with jax.default_matmul_precision(self.matmul_precision):
             return self._step(state, action)
 
@@ -158,7 +160,8 @@ class CheetahVel(CheetahBase):
     n_train_tasks, n_test_tasks = 45, 5
 
     def sample_tasks(self, key, n):
-        return {"velocity": jax.random.uniform(key, (n,), minval=0.075, maxval=3.0)}
+        return {"velocity": jax.random.uniform(key, (check_task_count(n),), minval=0.075,
+                                               maxval=3.0)}
 
     def reward(self, before, after, action, task):
         return -jnp.abs(self.x_velocity(before, after) - task["velocity"]) - \
@@ -171,7 +174,7 @@ class CheetahDir(CheetahBase):
 
     def sample_tasks(self, key, n):
         del key  # the two directions, alternating: train (+1, -1), test (+1, -1)
-        return {"direction": jnp.where(jnp.arange(n) % 2 == 0, 1.0, -1.0)}
+        return {"direction": jnp.where(jnp.arange(check_task_count(n)) % 2 == 0, 1.0, -1.0)}
 
     def reward(self, before, after, action, task):
         return task["direction"] * self.x_velocity(before, after) - \
@@ -194,7 +197,8 @@ class AntDir(MJXLocomotion):
         self.contact_cost_weight, self.max_angle = contact_cost_weight, max_angle
 
     def sample_tasks(self, key, n):
-        return {"angle": jax.random.uniform(key, (n,), minval=0.0, maxval=self.max_angle)}
+        return {"angle": jax.random.uniform(key, (check_task_count(n),), minval=0.0,
+                                            maxval=self.max_angle)}
 
     def observe(self, data):
         return jnp.concatenate([data.qpos[2:], data.qvel])   # 13 + 14
@@ -243,6 +247,7 @@ class ParamBase(MJXLocomotion):
     n_train_tasks, n_test_tasks = 45, 5
 
     def sample_tasks(self, key, n):
+        n = check_task_count(n)
         keys = jax.random.split(key, len(PARAM_FIELDS))
         tasks = {}
         for k, (field, base) in zip(keys, PARAM_FIELDS.items()):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs.base import Env, State, clip_action
+from envs.base import Env, State, check_task_count, clip_action
 
 
 class PointRobot(Env):
@@ -19,15 +19,18 @@ class PointRobot(Env):
     rtg_scale = 10.0
 
     def sample_tasks(self, key, n):
-        return {"goal": jax.random.uniform(key, (n, 2), minval=-1.0, maxval=1.0)}
+        return {"goal": jax.random.uniform(key, (check_task_count(n), 2), minval=-1.0,
+                                           maxval=1.0)}
 
     def reset(self, key, task):
         del key  # every episode starts at the origin
+        self.check_task(task)
         position = jnp.zeros(2)
         return State(obs=position, reward=jnp.zeros(()), done=jnp.array(False),
                      t=jnp.zeros((), jnp.int32), physics=position, task=task)
 
     def step(self, state, action):
+        self.check_action(action)
         position = state.physics + clip_action(action, self.action_high)
         reward = -jnp.linalg.norm(position - state.task["goal"])  # distance after the move
         t = state.t + 1

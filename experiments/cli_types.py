@@ -86,3 +86,19 @@ def env_name(text: str) -> str:
     """One registered env name."""
     from envs import registered_names
     return choice(text, registered_names(), "env")
+
+
+def jax_platform_error() -> str | None:
+    """None if JAX starts its backends here, else the one line saying why not: a
+    JAX_PLATFORMS that names a platform this machine lacks makes JAX fail with a bare
+    AssertionError at its first computation."""
+    import jax
+    try:
+        jax.devices()
+    except Exception as err:   # JAX's backend start raises whatever its plugin raises
+        named = os.environ.get("JAX_PLATFORMS")
+        what = f"JAX_PLATFORMS={named!r}" if named else "JAX"
+        return (f"{what}: JAX cannot start its backend here ({type(err).__name__}"
+                f"{': ' + str(err)[:120] if str(err) else ''}); unset JAX_PLATFORMS, or set it "
+                "to cpu or to an accelerator this machine has")
+    return None

@@ -5,8 +5,10 @@ Only this entry point parses flags. Bad input ends in one `error: ...` line and 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
 
 
@@ -63,6 +65,35 @@ class UsageError(Exception):
     pass
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM outside a training loop (`stop_on_sigterm`)."""
+
+
+@contextlib.contextmanager
+def stop_on_sigterm():
+    """Inside the block, SIGTERM (a scheduler's preemption, `timeout`) anywhere in a run ends
+    it as Ctrl-C does: one `error: interrupted` line and exit code 130 (`error_exit`). Long
+    stages install their own handler while they train, to stop after the chunk in flight with
+    one more save. The previous handler comes back after."""
+    def terminate(signum, frame):
+        raise Terminated("stopped by SIGTERM")
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def exit_quietly(code: int) -> int:
+    """An entry point's exit code; after a failure (its one `error:` line printed) stderr goes
+    to /dev/null, so that what the interpreter's shutdown prints (orbax's asyncio loops
+    closed mid-restore, say) never follows the error line."""
+    if code:
+        sys.stderr.flush()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+    return code
+
+
 def error_exit(err: BaseException, interrupted: str = "interrupted") -> int:
     """A CLI failure as one `error:` line on stderr and its exit code (130 for Ctrl-C or
     SIGTERM, else 2); a bug (an error with no user-facing line) is re-raised with its
@@ -105,8 +136,17 @@ def main(argv=None) -> int:
     parser = build_parser()
     # argparse's own usage errors already print one line and exit 2.
     args = parser.parse_args(argv)
+    with stop_on_sigterm():
+        return _run_command(args)
+
+
+def _run_command(args) -> int:
+    from experiments.cli_types import jax_platform_error
     from metadt_jax.configs import resolve
     try:
+        platform_error = jax_platform_error()
+        if platform_error:
+            raise UsageError(platform_error)
         seed, num_seeds = _int("seed", args.seed), _int("num-seeds", args.num_seeds)
         devices = _int("devices", args.devices)
         try:
@@ -166,4 +206,4 @@ def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: 
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_quietly(main()))

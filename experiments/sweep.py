@@ -114,9 +114,19 @@ def main(argv=None) -> int:
                    "(0: after every chunk)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
-    from experiments.run import error_exit, parse_overrides
+    from experiments.run import stop_on_sigterm
+    with stop_on_sigterm():
+        return _run_sweep(args, argv)
+
+
+def _run_sweep(args, argv) -> int:
+    from experiments.cli_types import jax_platform_error
+    from experiments.run import UsageError, error_exit, parse_overrides
     from metadt_jax.core.io import write_json
     try:
+        platform_error = jax_platform_error()
+        if platform_error:
+            raise UsageError(platform_error)
         if args.study:
             STUDIES.check(args.study)
         cells = plan(args, parse_overrides(args.set))
@@ -152,4 +162,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from experiments.run import exit_quietly
+    sys.exit(exit_quietly(main()))

@@ -1,7 +1,9 @@
 """The cache's layout: every path under `--cache` and the hash of every stage it is keyed by.
 
-    cache/sac/<env>-<sac hash>/checkpoints.npz       SAC's run: every checkpoint's actor, scored
+    cache/sac/<env>-<sac hash>/checkpoints.npz       SAC's run: every checkpoint's actor
+    cache/sac/<env>-<sac hash>/scores.json           their scores and the random policy's
     cache/sac/<env>-<sac hash>/sac.partial           SAC's state while it trains
+    <entry>.lock                                     held by the run making the entry
     cache/datasets/<env>-<data hash>/<type>.npz      the medium, expert and mixed datasets
     cache/datasets/<env>-<data hash>/policies.npz    the actors they are rolled out of
     cache/models/<env>-<dataset>-<data hash>/<stage>-<hash>[.partial]
@@ -51,6 +53,11 @@ def sac_record_path(cache: str, cfg: RunConfig, env: Env) -> str:
     part of, so that datasets of another rule reuse it."""
     folder = f"{cfg.env}-{sac_stage_hash(env, cfg.sac, cfg.data)}"
     return os.path.join(cache, "sac", folder, "checkpoints.npz")
+
+
+def sac_scores_path(record_path: str) -> str:
+    """The scores of the record's checkpoints, beside it (written after them)."""
+    return os.path.join(os.path.dirname(record_path), "scores.json")
 
 
 def sac_partial_dir(record_path: str) -> str:

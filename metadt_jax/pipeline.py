@@ -19,13 +19,14 @@ import numpy as np
 
 import envs
 import metadt_jax.algos  # noqa: F401  (the families register their algorithms on import)
-from metadt_jax.algos.common import FAMILIES, SCORES, FamilyJob, run_seeds, task_data
-from metadt_jax.cache import model_dir
+from metadt_jax.algos.common import FAMILIES, SCORES, Family, FamilyJob, run_seeds, task_data
+from metadt_jax.cache import dataset_path, model_dir
+from metadt_jax.collect.build_datasets import sac_peak_bytes
 from metadt_jax.collect.data_stage import ensure_datasets, sac_unlearned_tasks
 from metadt_jax.configs import MODES, RunConfig, check_algo
-from metadt_jax.core.errors import ConfigError
+from metadt_jax.core.errors import ConfigError, NonFiniteError
 from metadt_jax.core.io import write_json
-from metadt_jax.core.parallel import data_parallel
+from metadt_jax.core.parallel import data_parallel, device_memory_bytes
 from metadt_jax.core.resumable import LoopOptions
 from metadt_jax.data.dataset import OfflineDataset
 
@@ -86,6 +87,22 @@ def use_concurrent_gpu_schedule() -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {CONCURRENT_GPU_SCHEDULE}".strip()
 
 
+def check_memory(cfg: RunConfig, env, cache: str, family: Family) -> None:
+    """Raises ConfigError before any work if a stage of the run would hold more memory at once
+    than the device has, by the rough upper estimates of SAC (unless its datasets are
+    cached) and of the family's stages, naming the config values that set it."""
+    needs = family.peak_bytes(cfg, env)
+    if not os.path.exists(dataset_path(cache, cfg, cfg.dataset, env)):
+        needs["SAC on every task"] = (sac_peak_bytes(env, cfg.sac),
+                                      "sac.total_steps or sac.hidden")
+    have, device = device_memory_bytes(), jax.devices()[0]
+    for what, (need, set_by) in needs.items():
+        if need > have:
+            raise ConfigError(f"{what} would hold about {need / 2 ** 30:,.1f} GiB at once, and "
+                              f"this {device.platform} device has {have / 2 ** 30:,.1f} GiB: "
+                              f"lower {set_by}")
+
+
 def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = True,
         checkpoint_every_s: float = 30.0, devices: int = 1,
         later_modes: Sequence[str] = ()) -> dict:
@@ -96,9 +113,15 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     in next (a sweep's following cells), whose evaluations the family may compile ahead."""
     check_output_dir(out_dir)
     check_output_dir(cache, "--cache")
+    # A run that fails must not leave an earlier run's results under its name.
+    for name in ("results.json", "config.json"):
+        if os.path.isfile(os.path.join(out_dir, name)):
+            os.remove(os.path.join(out_dir, name))
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
                                  ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
     env = envs.make(cfg.env)
+    family = FAMILIES.get(check_algo(cfg.algo).family)
+    check_memory(cfg, env, cache, family)
     seeds = run_seeds(cfg)
     seconds: Dict[str, float] = {}
 
@@ -116,7 +139,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
                     seeds, eval_ids, eval_tasks,
                     LoopOptions(None, "", checkpoint_every_s, progress, log_dir), seconds, dp,
                     later_modes)
-    returns, losses, curve = FAMILIES.get(check_algo(cfg.algo).family)(job)
+    returns, losses, curve = family.train_and_evaluate(job)
     return _write_results(cfg, out_dir, dataset, data.train_ids, data.test_ids, train_eval_ids,
                           np.asarray(returns), losses, curve, seconds, data.target_return,
                           dp.n_devices)
@@ -129,6 +152,12 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
     (test tasks first), training-loss curve [n_logs, S] and test-return curve [n_evals, 2, S]."""
     seeds = run_seeds(cfg)
     n_seeds = len(seeds)
+    if not np.isfinite(returns).all():
+        seed_ids, task_ids, _ = np.nonzero(~np.isfinite(returns))
+        raise NonFiniteError(f"{cfg.algo}'s evaluation returns became NaN or inf (seeds "
+                             f"{sorted({seeds[i] for i in seed_ids})}, tasks "
+                             f"{sorted({int(eval_task) for eval_task in task_ids})} of the "
+                             f"evaluated list): a trained model's parameters are not finite")
     test_returns = returns[:, :len(test_ids)]                 # [S, task, episode]
     train_returns = returns[:, len(test_ids):]
     score = SCORES[cfg.mode]

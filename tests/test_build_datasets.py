@@ -9,8 +9,9 @@ import pytest
 
 import envs
 from envs import ENVS
-from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, medium_checkpoints,
-                                               medium_rule_text, save_sac_record,
+from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, load_sac_scores,
+                                               medium_checkpoints, medium_rule_text,
+                                               save_sac_record, save_sac_scores,
                                                select_dataset_policies, select_medium)
 from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.core.errors import ConfigError, DatasetError
@@ -90,12 +91,21 @@ def test_medium_steps_are_checked_against_the_sac_run_and_the_task_count():
 
 
 def test_sac_record_file_round_trip_and_refusals(tmp_path):
+    """The checkpoints' archive (written before they are scored) and the scores' file
+    beside it give back the record; each refuses another run's."""
     record = _record(50, 4)
-    path = str(tmp_path / "checkpoints.npz")
+    path, scores = str(tmp_path / "checkpoints.npz"), str(tmp_path / "scores.json")
     split = envs.make("point_robot").task_split()
     save_sac_record(path, record, "abc", split)
-    loaded = load_sac_record(path, "abc", split)
+    trained = load_sac_record(path, "abc", split)
+    assert set(record.summary) - set(trained.summary) == {"random_return", "checkpoint_scores",
+                                                          "after_sac_seconds"}
+    save_sac_scores(scores, record, "abc")
+    loaded = load_sac_scores(scores, trained, "abc")
     assert loaded.summary == record.summary
+    with pytest.raises(DatasetError, match="SAC scores .* made for config 'abc', this run has "
+                                           "'xyz'"):
+        load_sac_scores(scores, trained, "xyz")
     assert jax.tree.structure(loaded.checkpoints) == jax.tree.structure(record.checkpoints)
     jax.tree.map(np.testing.assert_array_equal, loaded.checkpoints, record.checkpoints)
     # The same choice from the file as from memory (the scores survive JSON exactly).

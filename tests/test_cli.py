@@ -486,7 +486,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
         _copy_cache(cache, tmp_path / name, "datasets")
         if world_model_of:
             for src in glob.glob(os.path.join(world_model_of, "models", "*", "world_model-*")):
-                shutil.copytree(src, tmp_path / name / os.path.relpath(src, world_model_of))
+                if os.path.isdir(src):   # not the entry's lock file beside it
+                    shutil.copytree(src, tmp_path / name / os.path.relpath(src, world_model_of))
         return str(tmp_path / name)
 
     cache1 = fresh_cache("c1")

@@ -4,6 +4,8 @@ load-or-train-then-save of a model stage."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
 from typing import Any, Callable, Dict, List, NamedTuple, Sequence, Tuple
 
 import jax
@@ -13,7 +15,8 @@ import numpy as np
 from envs.registry import Registry
 from metadt_jax.configs import MODES, RunConfig
 from metadt_jax.core.checkpoint import has_checkpoint, load_tree, remove, save_tree
-from metadt_jax.core.errors import NonFiniteError
+from metadt_jax.core.errors import DamagedCheckpointError, NonFiniteError
+from metadt_jax.core.locks import exclusive
 from metadt_jax.core.parallel import DataParallel
 from metadt_jax.core.resumable import LoopOptions, run_resumable
 from metadt_jax.data.dataset import OfflineDataset
@@ -97,26 +100,50 @@ class FamilyJob:
         return len(self.data.test_ids)
 
 
-# A family's train_and_evaluate(job) -> (episode returns [S, eval task, episode], training-loss
-# curve [n_logs][S], test-return curve [n_evals][2][S]); the algorithms name their family
-# (`configs.algorithms.Algorithm.family`).
-FamilyRun = Callable[[FamilyJob], Tuple[np.ndarray, list, list]]
+class Family(NamedTuple):
+    """An algorithm family, as `FAMILIES` holds it (its algorithms name it:
+    `configs.algorithms.Algorithm.family`)."""
+    # (job) -> (episode returns [S, eval task, episode], training-loss curve [n_logs][S],
+    # test-return curve [n_evals][2][S]).
+    train_and_evaluate: Callable[[FamilyJob], Tuple[np.ndarray, list, list]]
+    # (cfg, env) -> {what: (bytes it holds at once, the config values that set it)}: a rough
+    # upper estimate of its largest stages' memory, checked before any work.
+    peak_bytes: Callable[[RunConfig, Any], Dict[str, Tuple[float, str]]]
+
+
 FAMILIES = Registry("algorithm family")
+
+# Bytes of a float32 value.
+FLOAT_BYTES = 4
+
+
+def parameter_count(init: Callable, *args) -> int:
+    """The number of parameters `init(*args)` makes, from its shapes alone (nothing runs)."""
+    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(jax.eval_shape(init, *args)))
 
 
 def cached_stage(directory: str, config_hash: str, target, train: Callable[[LoopOptions], Any],
                  opts: LoopOptions) -> Tuple[Any, dict]:
     """A model stage's (tree, meta): loaded from `directory` when it holds this config's
     (`target`: the tree's shapes), else `train(loop options)` -> (tree, meta), resumable from
-    directory.partial, then saved there with the config hash in its meta."""
-    if has_checkpoint(directory):
-        return load_tree(directory, target, config_hash)
-    partial = directory + ".partial"
-    tree, meta = train(dataclasses.replace(opts, partial_dir=partial, config_hash=config_hash))
-    meta = {"config_hash": config_hash, **meta}
-    save_tree(directory, tree, meta)
-    remove(partial)
-    return tree, meta
+    directory.partial, then saved there with the config hash in its meta. A damaged
+    checkpoint (a file changed since it was written) is trained again, never used. Runs
+    sharing the cache wait for the one making the stage (`core.locks.exclusive`)."""
+    with exclusive(directory, os.path.basename(directory), opts.progress):
+        if has_checkpoint(directory):
+            try:
+                return load_tree(directory, target, config_hash)
+            except DamagedCheckpointError as err:
+                print(f"[cache] warning: {err}; training it again", file=sys.stderr,
+                      flush=True)
+                remove(directory)
+        partial = directory + ".partial"
+        tree, meta = train(dataclasses.replace(opts, partial_dir=partial,
+                                               config_hash=config_hash))
+        meta = {"config_hash": config_hash, **meta}
+        save_tree(directory, tree, meta)
+        remove(partial)
+        return tree, meta
 
 
 def mean_test_returns(run_eval: Dict[str, Callable], *args) -> np.ndarray:

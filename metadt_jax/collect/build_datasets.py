@@ -19,7 +19,7 @@ import io
 import json
 import time
 import zipfile
-from typing import Any, Dict, NamedTuple
+from typing import Any, Callable, Dict, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,8 +37,17 @@ from metadt_jax.cache import data_stage_hash, sac_stage_hash
 from metadt_jax.configs import DatasetConfig, SACConfig
 from metadt_jax.data.dataset import OfflineDataset, make_dataset
 from metadt_jax.core.errors import DatasetError, NonFiniteError
-from metadt_jax.core.io import atomic_path
+from metadt_jax.core.io import atomic_path, write_json
 from metadt_jax.core.resumable import LoopOptions, run_resumable
+
+
+def sac_peak_bytes(env: Env, cfg: SACConfig) -> float:
+    """A rough upper estimate of what SAC on every task holds at once: each task's replay
+    buffer of all its transitions and every checkpoint's actor (float32)."""
+    n_tasks, h = env.n_train_tasks + env.n_test_tasks, cfg.hidden
+    actor = (env.obs_dim + 1) * h + (h + 1) * h + 2 * (h + 1) * env.act_dim   # `Actor`'s layers
+    buffer = cfg.total_steps * (2 * env.obs_dim + env.act_dim + 1)
+    return 4.0 * n_tasks * (buffer + cfg.total_steps // cfg.save_every * actor)
 
 
 def train_sac(env: Env, tasks, cfg: SACConfig, key, opts: LoopOptions = LoopOptions()):
@@ -306,36 +315,53 @@ class SACRecord(NamedTuple):
 
 def train_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
                      progress: bool = True, partial_dir: str | None = None,
-                     checkpoint_every_s: float = 30.0, log_dir: str | None = None) -> SACRecord:
+                     checkpoint_every_s: float = 30.0, log_dir: str | None = None,
+                     keep_trained: Callable[[SACRecord], None] | None = None) -> SACRecord:
     """SAC on every task and the scores of all its checkpoints and of the uniform-random
     policy (paper App. B.2). With `partial_dir`, SAC's state is saved there every
-    `checkpoint_every_s` and an interrupted run resumes from it; the caller removes it once
-    the record is kept, so a run killed while scoring redoes at most the SAC steps after the
-    last save."""
-    keys = _data_keys(data_cfg.seed)
+    `checkpoint_every_s` and an interrupted run resumes from it. `keep_trained(record)` is
+    given the checkpoints before they are scored (the data stage writes them then, so a run
+    stopped while scoring trains no SAC again: `score_sac_record` finishes it)."""
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     t0 = time.perf_counter()
-    batch = stage_batch(env, sac_cfg, data_cfg, n_tasks)
     # The rollout program of the scoring and the datasets compiles while SAC trains.
     rollout_program = compile_ahead(_episode_program(env, sac_cfg, data_cfg.rollout_actions),
-                                    _call_shapes(env, sac_cfg, tasks, batch))
-    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, keys.sac, LoopOptions(
-        partial_dir, sac_stage_hash(env, sac_cfg, data_cfg), checkpoint_every_s, progress,
-        log_dir))
-    t_sac = time.perf_counter() - t0
-    # Wall-clock of each part after SAC: where the data stage's time goes. "scoring" includes
-    # any wait for the rollout program's compile.
-    seconds, t0 = {}, time.perf_counter()
-    rollout_program.result()
-    scores, r_random = checkpoint_and_random_returns(
-        env, tasks, checkpoints, sac_cfg, keys.score, keys.random, data_cfg.rollout_actions,
-        batch)
-    seconds["scoring"] = time.perf_counter() - t0
-    return SACRecord(jax.tree.map(np.asarray, checkpoints), {
-        "sac_seconds": t_sac, "after_sac_seconds": seconds,
-        "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist(),
+                                    _call_shapes(env, sac_cfg, tasks,
+                                                 stage_batch(env, sac_cfg, data_cfg, n_tasks)))
+    checkpoints, train_returns = train_sac(env, tasks, sac_cfg, _data_keys(data_cfg.seed).sac,
+                                           LoopOptions(partial_dir,
+                                                       sac_stage_hash(env, sac_cfg, data_cfg),
+                                                       checkpoint_every_s, progress, log_dir))
+    trained = SACRecord(jax.tree.map(np.asarray, checkpoints), {
+        "sac_seconds": time.perf_counter() - t0,
         "final_training_episode_return": train_returns[:, -1].tolist()})
+    if keep_trained is not None:
+        keep_trained(trained)
+    return score_sac_record(env, split, sac_cfg, data_cfg, trained, rollout_program.result)
+
+
+def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: DatasetConfig,
+                     trained: SACRecord, compiled: Callable = lambda: None) -> SACRecord:
+    """`trained` (SAC's checkpoints and training record) with the scores of every checkpoint
+    and of the uniform-random policy, acting as the datasets will (`data.rollout_actions`).
+    `compiled()` waits for the rollout program compiled ahead, if any."""
+    keys = _data_keys(data_cfg.seed)
+    tasks = jax.tree.map(jnp.asarray, split.tasks)
+    n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    # "scoring" includes any wait for the rollout program's compile.
+    t0 = time.perf_counter()
+    compiled()
+    scores, r_random = checkpoint_and_random_returns(
+        env, tasks, trained.checkpoints, sac_cfg, keys.score, keys.random,
+        data_cfg.rollout_actions, stage_batch(env, sac_cfg, data_cfg, n_tasks))
+    return SACRecord(trained.checkpoints, {
+        **trained.summary, "after_sac_seconds": {"scoring": time.perf_counter() - t0},
+        "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist()})
+
+
+# The record's entries that `score_sac_record` adds to a trained record's.
+SCORE_KEYS = ("after_sac_seconds", "random_return", "checkpoint_scores")
 
 
 def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
@@ -488,15 +514,39 @@ def load_dataset_policies(path: str, config_hash: str, split: TaskSplit) -> Data
 def save_sac_record(path: str, record: SACRecord, config_hash: str, split: TaskSplit) -> None:
     """One zip archive (atomic write) of every checkpoint's actor, `actors/<param path>.npy`
     [task, n_ckpt, ...], and metadata.json with the SAC stage's hash, the task split and the
-    scores. Its size is tasks x checkpoints x the actor's parameters x 4 bytes."""
+    training record (without the scores: `save_sac_scores`). Its size is tasks x checkpoints
+    x the actor's parameters x 4 bytes."""
+    trained = {k: v for k, v in record.summary.items() if k not in SCORE_KEYS}
     _write_archive(path, {"actors": record.checkpoints},
                    {"format": _RECORD_FORMAT, "config_hash": config_hash,
-                    "split": split.to_json(), "summary": record.summary})
+                    "split": split.to_json(), "summary": trained})
 
 
 def load_sac_record(path: str, config_hash: str, split: TaskSplit) -> SACRecord:
-    """Reads `save_sac_record`'s archive; raises DatasetError if it cannot be read or was made
-    for another SAC run or task split."""
+    """Reads `save_sac_record`'s archive (a record without scores); raises DatasetError if it
+    cannot be read or was made for another SAC run or task split."""
     meta, trees = _read_archive(path, "SAC checkpoints", _RECORD_FORMAT, ("actors",),
                                 config_hash, split)
     return SACRecord(trees["actors"], meta["summary"])
+
+
+def save_sac_scores(path: str, record: SACRecord, config_hash: str) -> None:
+    """The scores of a record's checkpoints (JSON, atomic), beside its archive."""
+    write_json(path, {"config_hash": config_hash,
+                      "scores": {k: record.summary[k] for k in SCORE_KEYS}})
+
+
+def load_sac_scores(path: str, trained: SACRecord, config_hash: str) -> SACRecord:
+    """`trained` with the scores `save_sac_scores` wrote; raises DatasetError if they cannot be
+    read or belong to another SAC run."""
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+        scores = {k: saved["scores"][k] for k in SCORE_KEYS}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DatasetError(f"SAC scores {path} cannot be read ({type(err).__name__}: "
+                           f"{str(err)[:160]})") from None
+    if saved.get("config_hash") != config_hash:
+        raise DatasetError(f"SAC scores {path} were made for config "
+                           f"{saved.get('config_hash')!r}, this run has {config_hash!r}")
+    return SACRecord(trained.checkpoints, {**trained.summary, **scores})

@@ -13,13 +13,16 @@ import jax
 import numpy as np
 
 from metadt_jax.cache import (data_stage_hash, dataset_path, policies_file, sac_partial_dir,
-                              sac_record_path, sac_stage_hash)
+                              sac_record_path, sac_scores_path, sac_stage_hash)
 from metadt_jax.collect.build_datasets import (load_dataset_policies, load_sac_record,
-                                               rollout_datasets, save_dataset_policies,
-                                               save_sac_record, select_dataset_policies,
+                                               load_sac_scores, rollout_datasets,
+                                               save_dataset_policies, save_sac_record,
+                                               save_sac_scores, score_sac_record,
+                                               select_dataset_policies,
                                                tasks_expert_not_above_random, train_sac_record)
 from metadt_jax.configs import RunConfig
 from metadt_jax.core.checkpoint import remove
+from metadt_jax.core.locks import exclusive
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 
 
@@ -27,18 +30,30 @@ def ensure_sac_record(cfg: RunConfig, env, cache: str, progress: bool,
                       checkpoint_every_s: float = 30.0, log_dir: str | None = None
                       ) -> tuple:
     """SAC and its checkpoint scores, unless kept in the cache: (SACRecord, trained now).
-    SAC's state is saved beside the record while it trains (an interrupted run resumes) and
-    removed once the record is written."""
+    SAC's state is saved beside the record while it trains (an interrupted run resumes); its
+    checkpoints are written before they are scored and its state removed then, so a run
+    stopped while scoring scores them again without SAC. Runs sharing the cache wait for the
+    one making the record."""
     path = sac_record_path(cache, cfg, env)
+    scores_path = sac_scores_path(path)
     sac_hash, split = sac_stage_hash(env, cfg.sac, cfg.data), env.task_split()
-    if os.path.exists(path):
-        return load_sac_record(path, sac_hash, split), False
-    partial = sac_partial_dir(path)
-    record = train_sac_record(env, split, cfg.sac, cfg.data, progress, partial,
-                              checkpoint_every_s, log_dir)
-    save_sac_record(path, record, sac_hash, split)
-    remove(partial)
-    return record, True
+
+    def keep(trained):
+        save_sac_record(path, trained, sac_hash, split)
+        remove(sac_partial_dir(path))
+
+    with exclusive(path, "SAC's checkpoints", progress):
+        if not os.path.exists(path):
+            record = train_sac_record(env, split, cfg.sac, cfg.data, progress,
+                                      sac_partial_dir(path), checkpoint_every_s, log_dir, keep)
+            save_sac_scores(scores_path, record, sac_hash)
+            return record, True
+        trained = load_sac_record(path, sac_hash, split)
+        if os.path.exists(scores_path):
+            return load_sac_scores(scores_path, trained, sac_hash), False
+        record = score_sac_record(env, split, cfg.sac, cfg.data, trained)
+        save_sac_scores(scores_path, record, sac_hash)
+        return record, False
 
 
 def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
@@ -51,30 +66,9 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
     (`ensure_sac_record`), which SAC trains only when the cache does not hold them: datasets
     of another Medium rule cost no SAC."""
     paths = {t: dataset_path(cache, cfg, t, env) for t in ("medium", "expert", "mixed")}
-    if not all(os.path.exists(p) for p in paths.values()):
-        policies_path = policies_file(os.path.dirname(paths["medium"]))
-        data_hash = data_stage_hash(env, cfg.sac, cfg.data)
-        split = env.task_split()
-        if os.path.exists(policies_path):
-            policies = load_dataset_policies(policies_path, data_hash, split)
-            source = f"policies from {policies_path}"
-        else:
-            record, trained = ensure_sac_record(cfg, env, cache, progress, checkpoint_every_s,
-                                                log_dir)
-            policies = select_dataset_policies(record, cfg.sac, cfg.data)
-            save_dataset_policies(policies_path, policies, data_hash, split)
-            source = (_sac_parts(record.summary) if trained else
-                      f"SAC checkpoints from {sac_record_path(cache, cfg, env)} (no SAC)")
-        t0 = time.perf_counter()
-        datasets = rollout_datasets(env, split, cfg.sac, cfg.data, policies)
-        t_rollouts, t0 = time.perf_counter() - t0, time.perf_counter()
-        for name, path in paths.items():
-            save_dataset(path, datasets[name])
-        if progress:
-            print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
-                  f"{time.perf_counter() - t0:.1f} s; Medium: "
-                  f"{policies.summary.get('medium_rule', 'as recorded')}", file=sys.stderr,
-                  flush=True)
+    with exclusive(os.path.dirname(paths["medium"]), "the datasets", progress):
+        _make_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir, paths)
+    dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
     dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
     unlearned = sac_unlearned_tasks(dataset)
     if unlearned:
@@ -84,6 +78,36 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
               "their Medium and Expert data are not those of a learned policy; train SAC "
               "longer (sac.total_steps)", file=sys.stderr, flush=True)
     return dataset
+
+
+def _make_datasets(cfg: RunConfig, env, cache: str, progress: bool, checkpoint_every_s: float,
+                   log_dir: str | None, paths: dict) -> None:
+    """The three datasets at `paths` (type -> file), unless all are there."""
+    if all(os.path.exists(p) for p in paths.values()):
+        return
+    policies_path = policies_file(os.path.dirname(paths["medium"]))
+    data_hash = data_stage_hash(env, cfg.sac, cfg.data)
+    split = env.task_split()
+    if os.path.exists(policies_path):
+        policies = load_dataset_policies(policies_path, data_hash, split)
+        source = f"policies from {policies_path}"
+    else:
+        record, trained = ensure_sac_record(cfg, env, cache, progress, checkpoint_every_s,
+                                            log_dir)
+        policies = select_dataset_policies(record, cfg.sac, cfg.data)
+        save_dataset_policies(policies_path, policies, data_hash, split)
+        source = (_sac_parts(record.summary) if trained else
+                  f"SAC checkpoints from {sac_record_path(cache, cfg, env)} (no SAC)")
+    t0 = time.perf_counter()
+    datasets = rollout_datasets(env, split, cfg.sac, cfg.data, policies)
+    t_rollouts, t0 = time.perf_counter() - t0, time.perf_counter()
+    for name, path in paths.items():
+        save_dataset(path, datasets[name])
+    if progress:
+        print(f"[datasets] {source}, rollouts {t_rollouts:.1f} s, writes "
+              f"{time.perf_counter() - t0:.1f} s; Medium: "
+              f"{policies.summary.get('medium_rule', 'as recorded')}", file=sys.stderr,
+              flush=True)
 
 
 def sac_unlearned_tasks(dataset: OfflineDataset) -> List[int]:

@@ -24,6 +24,8 @@ from metadt_jax.core.checks import (as_field_value, check, check_choice, check_f
                                     check_positive, check_positive_ints)
 from metadt_jax.core.errors import ConfigError
 
+# The largest seed (a run's seeds are seed .. seed + num_seeds - 1): JAX's keys take 32 bits.
+MAX_SEED = 2 ** 31 - 1
 # The stages every run carries, by name; an algorithm may add its own (`Algorithm.stages`).
 SHARED_STAGES = {"sac": SACConfig, "data": DatasetConfig, "world_model": WorldModelConfig,
                  "meta_dt": MetaDTConfig, "eval": EvalConfig, "split": SplitConfig}
@@ -153,8 +155,10 @@ def validate(cfg: RunConfig) -> None:
     s, d, w, m, e = cfg.sac, cfg.data, cfg.world_model, cfg.meta_dt, cfg.eval
     for name, stage in cfg.stages().items():
         check_field_types(name, stage)
-    check(cfg.seed >= 0, "seed", "an integer >= 0", cfg.seed)
     check(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1", cfg.num_seeds)
+    check(0 <= cfg.seed <= MAX_SEED - cfg.num_seeds + 1, "seed",
+          f"an integer in [0, {MAX_SEED - cfg.num_seeds + 1}] (seeds up to {MAX_SEED} with "
+          f"num_seeds {cfg.num_seeds})", cfg.seed)
     check_positive_ints(("sac.total_steps", s.total_steps), ("sac.save_every", s.save_every),
                         ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
                         ("sac.envs_per_task", s.envs_per_task),

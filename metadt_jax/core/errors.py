@@ -18,6 +18,16 @@ class CheckpointError(MetaDTError):
     """A checkpoint that cannot be read or belongs to another config."""
 
 
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint whose files differ from what was written (their digests): a stage trains
+    it again rather than use it."""
+
+
+class StorageError(MetaDTError):
+    """A write that the file system refused (full, read-only, no permission): the message
+    names the path."""
+
+
 class NonFiniteError(MetaDTError):
     """A loss or SAC's training episodes became NaN or inf; the message names the stage and
     step (and SAC's tasks)."""

@@ -8,32 +8,45 @@ import tempfile
 from contextlib import contextmanager
 from typing import Any
 
+from metadt_jax.core.errors import StorageError
+
+
+def storage_error(path: str, err: OSError) -> StorageError:
+    """The one-line error of a refused write (a full disk, say) of `path`."""
+    return StorageError(f"cannot write {path}: {err.strerror or err}")
+
 
 @contextmanager
 def atomic_path(path: str):
-    """Yields a temporary path in the target's folder; renamed onto `path` only on success."""
+    """Yields a temporary path in the target's folder; renamed onto `path` only on success.
+    An OSError while writing (a full disk) removes the temporary file and raises
+    StorageError naming `path`."""
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=directory)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600; give the file ordinary permissions
+    tmp = None
     try:
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=directory)
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600; give the file ordinary permissions
         yield tmp
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        raise storage_error(path, err) from None
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.remove(tmp)
 
 
 def write_json(path: str, obj: Any) -> None:
+    """Strict JSON (no NaN or Infinity tokens: ValueError instead), written atomically."""
+    text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n"
     with atomic_path(path) as tmp:
         with open(tmp, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
+            f.write(text)
 
 
 def write_text(path: str, text: str) -> None:

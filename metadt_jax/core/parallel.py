@@ -9,6 +9,7 @@ lists all hosts' devices and the same mesh spans them (README: CLI, `--devices`)
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -57,3 +58,13 @@ def data_parallel(n_devices: int, batch_sizes=()) -> DataParallel:
         return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
     return DataParallel(n, constrain, replicate)
+
+
+def device_memory_bytes(device=None) -> float:
+    """Memory the device can hold: an accelerator's allocator limit, or the host's physical
+    memory for a CPU (whose memory_stats says none)."""
+    device = device or jax.devices()[0]
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if stats and stats.get("bytes_limit"):
+        return float(stats["bytes_limit"])
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))

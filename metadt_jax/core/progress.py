@@ -9,7 +9,7 @@ import sys
 import time
 from typing import Optional
 
-from metadt_jax.core.io import write_text
+from metadt_jax.core.io import storage_error, write_text
 
 
 class Progress:
@@ -27,10 +27,13 @@ class Progress:
         self._writer = None
         if log_dir is not None:
             self._csv_path = os.path.join(log_dir, f"{stage}.csv")
-            os.makedirs(log_dir, exist_ok=True)
-            _keep_rows_up_to(self._csv_path, resumed_at)
-            from tensorboardX import SummaryWriter
-            self._writer = SummaryWriter(os.path.join(log_dir, "tensorboard"))
+            try:
+                os.makedirs(log_dir, exist_ok=True)
+                _keep_rows_up_to(self._csv_path, resumed_at)
+                from tensorboardX import SummaryWriter
+                self._writer = SummaryWriter(os.path.join(log_dir, "tensorboard"))
+            except OSError as err:
+                raise storage_error(log_dir, err) from None
 
     def update(self, done: int, **metrics) -> None:
         if self.log_dir is not None:
@@ -45,16 +48,21 @@ class Progress:
               f"{rate:.1f} {self.unit}/s ETA {eta:.0f}s{extra}", file=self.stream, flush=True)
 
     def _log(self, done: int, metrics: dict) -> None:
-        new = not os.path.exists(self._csv_path)
-        with open(self._csv_path, "a", newline="") as f:
-            writer = csv.writer(f)
-            if new:
-                writer.writerow([self.unit, "seconds", *metrics])
-            writer.writerow([done, f"{time.perf_counter() - self.start:.3f}",
-                             *(f"{v:.6g}" for v in metrics.values())])
-        for name, value in metrics.items():
-            self._writer.add_scalar(f"{self.stage}/{name}", value, done)
-        self._writer.flush()
+        """One CSV row and the TensorBoard scalars; a refused write (a full disk) is a
+        StorageError naming the log folder."""
+        try:
+            new = not os.path.exists(self._csv_path)
+            with open(self._csv_path, "a", newline="") as f:
+                writer = csv.writer(f)
+                if new:
+                    writer.writerow([self.unit, "seconds", *metrics])
+                writer.writerow([done, f"{time.perf_counter() - self.start:.3f}",
+                                 *(f"{v:.6g}" for v in metrics.values())])
+            for name, value in metrics.items():
+                self._writer.add_scalar(f"{self.stage}/{name}", value, done)
+            self._writer.flush()
+        except OSError as err:
+            raise storage_error(self.log_dir, err) from None
 
     def note(self, message: str) -> None:
         if self.enabled:

@@ -6,8 +6,8 @@ model's input window is built by `inputs.py` for training and evaluation alike. 
 one `register_variant` line."""
 import dataclasses
 
-from metadt_jax.algos.common import FAMILIES
-from metadt_jax.algos.meta_dt.stages import FAMILY, train_and_evaluate
+from metadt_jax.algos.common import FAMILIES, Family
+from metadt_jax.algos.meta_dt.stages import FAMILY, peak_bytes, train_and_evaluate
 from metadt_jax.configs import ALGORITHMS, Algorithm
 from metadt_jax.core.checks import check_eval_every
 
@@ -22,7 +22,7 @@ def register_variant(name: str, transform) -> None:
     ALGORITHMS.register(name, Algorithm(FAMILY, transform=transform, validate=validate))
 
 
-FAMILIES.register(FAMILY, train_and_evaluate)
+FAMILIES.register(FAMILY, Family(train_and_evaluate, peak_bytes))
 register_variant("meta_dt", lambda c: c)
 register_variant("dt", lambda c: dataclasses.replace(c, use_context=False, use_prompt=False))
 register_variant("prompt_dt", lambda c: dataclasses.replace(

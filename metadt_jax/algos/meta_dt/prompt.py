@@ -15,14 +15,23 @@ from metadt_jax.models.world_model import WorldModel, prediction_error
 
 
 def window_error_sums(errors: jax.Array, k: int) -> jax.Array:
-    """errors [..., T] -> sums over every k-step window [..., T - k + 1] (entry j: t = j..j+k-1)."""
+    """errors [..., T] -> sums over every k-step window [..., T - k + 1] (entry j: t = j..j+k-1).
+    Raises ValueError unless k is an integer in [1, T]."""
+    T = jnp.shape(errors)[-1] if jnp.ndim(errors) else 0
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= T:
+        raise ValueError(f"k (the prompt length) must be an integer in [1, {T}], the length of "
+                         f"`errors` (shape {jnp.shape(errors)}); got {k!r}")
     csum = jnp.cumsum(errors, -1)
     csum = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum], -1)
     return csum[..., k:] - csum[..., :-k]
 
 
 def select_complementary_prompt(window_sums: jax.Array) -> jax.Array:
-    """Start j of the window with the largest world-model error (paper Eq. 4): argmax."""
+    """Start j of the window with the largest world-model error (paper Eq. 4): argmax.
+    Raises ValueError on an empty last axis (no window)."""
+    if not jnp.ndim(window_sums) or jnp.shape(window_sums)[-1] == 0:
+        raise ValueError(f"window_sums must hold at least one window on its last axis; got "
+                         f"shape {jnp.shape(window_sums)}")
     return jnp.argmax(window_sums, -1)
 
 

@@ -6,17 +6,17 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Callable, Dict, List, NamedTuple, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs
-from metadt_jax.algos.common import (EVAL_STREAM, TRANSFORMER_STREAM, WORLD_MODEL_STREAM,
-                                     FamilyJob, TaskData, cached_stage, check_finite,
-                                     mean_test_returns, run_seeds, seed_keys, task_data,
-                                     train_with_curves)
+from metadt_jax.algos.common import (EVAL_STREAM, FLOAT_BYTES, TRANSFORMER_STREAM,
+                                     WORLD_MODEL_STREAM, FamilyJob, TaskData, cached_stage,
+                                     check_finite, mean_test_returns, run_seeds, seed_keys,
+                                     task_data, train_with_curves)
 from metadt_jax.algos.meta_dt.evaluate import (Evaluator, PolicyParams, make_evaluator,
                                                needs_expert_demos)
 from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train, prepare_training_data
@@ -189,6 +189,38 @@ def expert_demos(cfg: RunConfig, env, cache: str, task_ids: np.ndarray):
                  for name in ("observations", "actions", "rewards"))
 
 
+def peak_bytes(cfg: RunConfig, env) -> Dict[str, Tuple[float, str]]:
+    """Rough upper estimates (`algos.common.Family.peak_bytes`) of the world model's and the
+    transformer's training steps for every seed: parameters with their gradient and Adam
+    moments, the batch's activations kept for the backward pass, and the training data."""
+    S, m, w = cfg.num_seeds, cfg.meta_dt, cfg.world_model
+    n_train = cfg.split.train_tasks or env.n_train_tasks
+    steps = n_train * cfg.data.episodes_per_task * env.episode_len
+    returns = m.histogram_bins if m.return_token == "histogram" else 1
+    tokens = (4 if m.use_context and m.z_layout == "token" else 3) * m.seq_len + \
+        (3 * m.prompt_len if m.use_prompt else 0)
+    d = m.d_model
+    params = m.n_layers * (4 * d * d + 2 * d * m.mlp_dim + 9 * d) + d * (
+        env.obs_dim + env.act_dim + returns + w.latent_dim + env.episode_len + 4)
+    activations = m.batch_size * tokens * m.n_layers * (12 * d + 2 * m.mlp_dim +
+                                                       4 * m.n_heads * tokens)
+    data = steps * (env.obs_dim + env.act_dim + returns + w.latent_dim) * (
+        S if m.use_context else 1)
+    transformer = FLOAT_BYTES * (S * (4 * params + 2 * activations) + data)
+    wm_width = w.context_horizon * (3 * w.input_embed_dim + 4 * w.gru_hidden) + \
+        2 * max(w.decoder_layers, 1) * w.decoder_hidden + env.obs_dim
+    wm_params = 3 * w.gru_hidden * (3 * w.input_embed_dim + w.gru_hidden) + \
+        2 * w.decoder_hidden * (w.decoder_hidden * w.decoder_layers + 2 * env.obs_dim)
+    world_model = FLOAT_BYTES * (S * (4 * wm_params + 2 * w.batch_size * wm_width) +
+                                 steps * (2 * env.obs_dim + env.act_dim + 1))
+    seeds = f"--num-seeds ({S})"
+    return {"the transformer's training step": (transformer, f"meta_dt.batch_size "
+                                                f"({m.batch_size}), meta_dt.seq_len, "
+                                                f"meta_dt.d_model or {seeds}"),
+            "the world model's training step": (world_model, f"world_model.batch_size "
+                                                f"({w.batch_size}) or {seeds}")}
+
+
 def train_and_evaluate(job: FamilyJob):
     """Trains (or loads) the world model and the transformer of job.cfg for every seed and
     evaluates them in cfg.mode on the job's tasks. The transformer's programs (unless it is on
@@ -291,8 +323,14 @@ class TrainedPolicy(NamedTuple):
     test_ids: np.ndarray
 
     def tasks(self, ids):
-        """The task parameters of task ids `ids` ([n] arrays), as the evaluator takes them."""
-        return jax.tree.map(jnp.asarray, self.env.task_split().select(np.asarray(ids)))
+        """The task parameters of task ids `ids` ([n] arrays), as the evaluator takes them.
+        Raises ValueError unless every id is one of the env's tasks."""
+        ids, n = np.asarray(ids), self.env.n_train_tasks + self.env.n_test_tasks
+        if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer) or \
+                not ((0 <= ids) & (ids < n)).all():
+            raise ValueError(f"ids must be a list of task ids in [0, {n}) of {self.env.name}; "
+                             f"got {ids.tolist()}")
+        return jax.tree.map(jnp.asarray, self.env.task_split().select(ids))
 
     @property
     def eval_keys(self) -> jax.Array:

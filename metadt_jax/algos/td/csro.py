@@ -26,6 +26,7 @@ few-shot protocol.
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -38,7 +39,7 @@ from metadt_jax.algos.td.td_agent import (TDState, TransitionStats, features, ga
                                           make_td3bc, masked_mean, sample_batch_tasks,
                                           sample_in_tasks, td_batch)
 
-LOG_2PI = jnp.log(2.0 * jnp.pi)
+LOG_2PI = math.log(2.0 * math.pi)   # a Python float: importing starts no backend
 
 
 def gaussian_log_likelihood(y, mean, log_var) -> jax.Array:

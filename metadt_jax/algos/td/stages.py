@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable, Dict, List, NamedTuple, Optional
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import jax
 import numpy as np
 
 from envs.registry import Registry
-from metadt_jax.algos.common import (EVAL_STREAM, FAMILIES, FamilyJob, cached_stage,
-                                     check_finite, mean_test_returns, seed_keys,
+from metadt_jax.algos.common import (EVAL_STREAM, FAMILIES, FLOAT_BYTES, Family, FamilyJob,
+                                     cached_stage, check_finite, mean_test_returns, seed_keys,
                                      train_with_curves)
 from metadt_jax.algos.td import corro, csro
 from metadt_jax.algos.td.config import TDConfig, td_presets, validate_td
@@ -248,4 +248,20 @@ def train_and_evaluate(job: FamilyJob):
     return returns, meta["loss_curve"], meta["test_return_curve"]
 
 
-FAMILIES.register(FAMILY, train_and_evaluate)
+def peak_bytes(cfg: RunConfig, env) -> Dict[str, Tuple[float, str]]:
+    """A rough upper estimate (`algos.common.Family.peak_bytes`) of the actor-critic's
+    training step for every seed: its networks with gradients and Adam moments, a batch's
+    activations and the training transitions."""
+    t, S = cfg.td, cfg.num_seeds
+    width = env.obs_dim + env.act_dim + 64          # s, a and a generous z
+    networks = 3 * (t.layers * t.hidden * t.hidden + width * t.hidden)   # actor, 2 critics
+    n_train = cfg.split.train_tasks or env.n_train_tasks
+    data = n_train * cfg.data.episodes_per_task * env.episode_len * (2 * env.obs_dim +
+                                                                     env.act_dim + 1)
+    step = FLOAT_BYTES * (S * (4 * networks + 2 * t.batch_size * t.layers * t.hidden * 6) +
+                          data)
+    return {"the actor-critic's training step": (step, f"td.batch_size ({t.batch_size}), "
+                                                 f"td.hidden or --num-seeds ({S})")}
+
+
+FAMILIES.register(FAMILY, Family(train_and_evaluate, peak_bytes))
