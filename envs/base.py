@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import functools
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Dict, Optional
 
 import jax
 import jax.numpy as jnp
@@ -122,6 +122,26 @@ class Env(abc.ABC):
         if np.shape(action) != (self.act_dim,):
             raise ValueError(f"action must have shape ({self.act_dim},) for {self.name}; got "
                              f"{np.shape(action)}")
+
+    def frame(self, state: State) -> jax.Array:
+        """What a picture of the state needs, [F] (pure; evaluation records it per step of the
+        episodes it shows): the observation here; MJX envs give qpos, so that a trajectory can
+        be rendered."""
+        return state.obs
+
+    def trace(self, observations: np.ndarray, task: Any) -> Dict[str, np.ndarray]:
+        """Quantities a report plots over an episode, from its observations [T + 1, obs_dim]
+        (the reset's, then after each step) and its task (numpy): name -> [T + 1] series or
+        [T + 1, 2] planar path. The same function reads the agent's episodes and the
+        datasets' (none here)."""
+        del observations, task
+        return {}
+
+    def trace_targets(self, task: Any) -> Dict[str, np.ndarray]:
+        """What a trace series aims at in this task, by the series' name: [] for a [T + 1]
+        series (a target value), [2] for a path (a goal point); none here."""
+        del task
+        return {}
 
     def simulator_settings(self) -> dict:
         """Constructor settings that change the simulated dynamics (none here). The data stage

@@ -286,6 +286,10 @@ class MetaWorldEnv(Env):
         return State(obs=obs, reward=reward, done=t >= HORIZON, t=t, physics=state.physics,
                      task=state.task)
 
+    def trace(self, observations, task):
+        del task   # the goal is hidden (module docstring)
+        return {"hand x-y": np.asarray(observations)[:, :2]}   # obs[0:3] is the hand's xyz
+
 
 class Reach(MetaWorldEnv):
     name, benchmark = "reach", "reach-v3"

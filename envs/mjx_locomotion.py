@@ -96,16 +96,25 @@ class MJXLocomotion(Env):
         return self.mjx_model
 
     def reset(self, key, task):
-        self.check_task(task)
-        with jax.default_matmul_precision(self.matmul_precision):
-            return self._reset(key, task)
+        return self.reset_in(self.task_model(task), key, task)
 
     def step(self, state, action):
+        return self.step_in(self.task_model(state.task), state, action)
+
+    def reset_in(self, model: mjx.Model, key, task):
+        """`reset` with the physics of `model`, an mjx.Model of this env's (`task_model`'s, or
+        one with other parameters: brax's domain-randomisation wrapper swaps it)."""
+        self.check_task(task)
+        with jax.default_matmul_precision(self.matmul_precision):
+            return self._reset(model, key, task)
+
+    def step_in(self, model: mjx.Model, state, action):
+        """`step` with the physics of `model` (see `reset_in`)."""
         self.check_action(action)
         with jax.default_matmul_precision(self.matmul_precision):
-            return self._step(state, action)
+            return self._step(model, state, action)
 
-    def _reset(self, key, task):
+    def _reset(self, model, key, task):
         k_pos, k_vel = jax.random.split(key)
         n = self.reset_noise
         qpos = self.init_qpos + jax.random.uniform(k_pos, self.init_qpos.shape, minval=-n,
@@ -115,13 +124,11 @@ class MJXLocomotion(Env):
                                                        maxval=n)
         else:
             qvel = self.init_qvel + n * jax.random.normal(k_vel, self.init_qvel.shape)
-        model = self.task_model(task)
         data = mjx.forward(model, mjx.make_data(model).replace(qpos=qpos, qvel=qvel))
         return State(obs=self.observe(data), reward=jnp.zeros(()), done=jnp.array(False),
                      t=jnp.zeros((), jnp.int32), physics=data, task=task)
 
-    def _step(self, state, action):
-        model = self.task_model(state.task)
+    def _step(self, model, state, action):
         action = jnp.clip(action, -self.action_high, self.action_high)
         before = state.physics
         data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(model, d),
@@ -130,6 +137,9 @@ class MJXLocomotion(Env):
         t = state.t + 1
         return State(obs=self.observe(data), reward=reward, done=t >= self.episode_len, t=t,
                      physics=data, task=state.task)
+
+    def frame(self, state):
+        return state.physics.qpos   # [nq]: what rendering a trajectory needs
 
     def x_velocity(self, before, after):
         return (after.qpos[0] - before.qpos[0]) / self.dt
@@ -154,6 +164,11 @@ class CheetahBase(MJXLocomotion):
         # qpos[1:] (8), qvel (9), torso position (3: gym's get_body_com = data.xpos)
         return jnp.concatenate([data.qpos[1:], data.qvel, data.xpos[self.torso]])
 
+    def trace(self, observations, task):
+        # obs[8] = qvel[0], the root's forward velocity at the end of the step (the reward's
+        # velocity is the step's mean, from the root's displacement).
+        return {"forward velocity": np.asarray(observations)[:, 8]}
+
 
 class CheetahVel(CheetahBase):
     name = "cheetah_vel"
@@ -166,6 +181,9 @@ class CheetahVel(CheetahBase):
     def reward(self, before, after, action, task):
         return -jnp.abs(self.x_velocity(before, after) - task["velocity"]) - \
             0.05 * jnp.sum(jnp.square(action))
+
+    def trace_targets(self, task):
+        return {"forward velocity": np.asarray(task["velocity"])}
 
 
 class CheetahDir(CheetahBase):
@@ -202,6 +220,11 @@ class AntDir(MJXLocomotion):
 
     def observe(self, data):
         return jnp.concatenate([data.qpos[2:], data.qvel])   # 13 + 14
+
+    def trace(self, observations, task):
+        # obs[13:15] = qvel[0:2], the torso's planar velocity, onto the task's direction.
+        direction = np.stack([np.cos(task["angle"]), np.sin(task["angle"])])
+        return {"heading velocity": np.asarray(observations)[:, 13:15] @ direction}
 
     def reward(self, before, after, action, task):
         velocity = (after.qpos[:2] - before.qpos[:2]) / self.dt
@@ -268,6 +291,12 @@ class ParamBase(MJXLocomotion):
 
     def observe(self, data):
         return jnp.concatenate([data.qpos[1:], jnp.clip(data.qvel, -10.0, 10.0)])
+
+    def trace(self, observations, task):
+        # obs = qpos[1:] (rootz first), then qvel clipped to ±10 (qvel[0]: forward velocity).
+        observations = np.asarray(observations)
+        return {"height": observations[:, 0],
+                "forward velocity": observations[:, self.mj_model.nq - 1]}
 
     def reward(self, before, after, action, task):
         return self.x_velocity(before, after) + 1.0 - 1e-3 * jnp.sum(jnp.square(action))

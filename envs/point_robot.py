@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.base import Env, State, check_task_count, clip_action
 
@@ -36,3 +37,9 @@ class PointRobot(Env):
         t = state.t + 1
         return State(obs=position, reward=reward, done=t >= self.episode_len, t=t,
                      physics=position, task=state.task)
+
+    def trace(self, observations, task):
+        return {"position": np.asarray(observations)[:, :2]}   # [T + 1, 2], from the origin
+
+    def trace_targets(self, task):
+        return {"position": np.asarray(task["goal"])}

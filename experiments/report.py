@@ -6,7 +6,11 @@ mean ± standard error over seeds with the paper's figure beside ours
 (experiments/paper_results.json, copied from the paper's tables), and a table per
 hyperparameter study. Runs trained with eval.eval_every > 0 also get return curves,
 DIR/curves/<env>-<dataset>-<mode>.png: the mean over seeds with a 95% bootstrap confidence
-interval (seeds resampled with replacement) against training steps.
+interval (seeds resampled with replacement) against training steps. Runs whose results.json
+holds the test-task record get per-task pictures, DIR/tasks/<run>-returns.png and
+-traces.png, each with the data it draws as JSON beside it (experiments.task_pictures), and
+runs on the MJX envs a page per test task playing its shown episode in brax's viewer,
+DIR/pages/<run>-task<id>.html (experiments.episode_pages).
 """
 from __future__ import annotations
 
@@ -18,6 +22,9 @@ from collections import defaultdict
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
+
+from experiments.episode_pages import write_pages
+from experiments.task_pictures import draw_task_pictures
 
 PAPER_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_results.json")
 ALGO_ORDER = ("meta_dt", "prompt_dt", "generalized_dt", "corro", "csro", "dt", "wo_context",
@@ -197,8 +204,10 @@ def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
     return written
 
 
-def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
-    """Writes root/report.md (and root/curves/*.png); returns the markdown."""
+def build_report(root: str, paper_path: str = PAPER_RESULTS, video: bool = False) -> str:
+    """Writes root/report.md (and root/curves/*.png, root/tasks/*, root/pages/*.html; with
+    `video`, the test episodes' GIFs under root/videos where MuJoCo can render); returns the
+    markdown."""
     from metadt_jax.core.errors import ConfigError
     from metadt_jax.core.io import write_text
     if not os.path.isdir(root):
@@ -208,6 +217,10 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
     if not runs:
         raise ConfigError(f"no results.json under {root}: nothing to report")
     curves = plot_curves(runs, root)
+    pictures = draw_task_pictures(runs, root, ALGO_ORDER)
+    pages, no_pages = write_pages(runs, root)
+    for line in no_pages:
+        print(f"[report] {line}", file=sys.stderr)
     lines = [f"# Results under {os.path.basename(os.path.abspath(root))}", "",
              f"{len(runs)} runs. Devices: "
              f"{', '.join(sorted({r.get('device', '?') for r in runs}))}.", ""]
@@ -215,6 +228,21 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS) -> str:
     if curves:
         lines += ["## Curves (mean over seeds, 95% bootstrap CI)", ""]
         lines += [f"![{c}](curves/{c})" for c in curves] + [""]
+    if pictures:
+        lines += ["## Per test task (returns; the shown evaluation episode traced)", ""]
+        lines += [f"![{os.path.basename(p)}]({p})" for p in pictures] + [""]
+    if pages:
+        lines += ["## Episode pages (seed 0's shown episode in brax's viewer; open in a browser "
+                  "online: it loads three.js from a CDN)", ""]
+        lines += [f"- [{os.path.basename(p)}]({p})" for p in pages] + [""]
+    if video:
+        from experiments.videos import write_videos
+        videos, skipped = write_videos(runs, root)
+        for line in skipped:
+            print(f"[report] {line}", file=sys.stderr)
+        if videos:
+            lines += ["## Videos (seed 0's shown episode)", ""]
+            lines += [f"- [{os.path.basename(v)}]({v})" for v in videos] + [""]
     text = "\n".join(lines)
     write_text(os.path.join(root, "report.md"), text)
     return text
@@ -225,10 +253,13 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dir", help="a sweep directory or any directory holding runs")
     p.add_argument("--paper", default=PAPER_RESULTS, help="the paper's tables (JSON)")
+    p.add_argument("--video", action="store_true",
+                   help="also a GIF of each MuJoCo run's test episodes (needs an OpenGL backend "
+                        "for MuJoCo, e.g. MUJOCO_GL=egl; without one a line says it is skipped)")
     args = p.parse_args(argv)
     from metadt_jax.core.errors import USER_ERRORS
     try:
-        print(build_report(args.dir, args.paper))
+        print(build_report(args.dir, args.paper, args.video))
     except (OSError, ValueError, *USER_ERRORS) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

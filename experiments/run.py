@@ -21,7 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "world model (Alg. 1), train Meta-DT (Alg. 2, 3) and evaluate it on the "
                     "held-out tasks (Alg. 4 few-shot or Alg. 5 zero-shot). Stages whose output "
                     "is already in --cache for the same config are reused.")
-    p.add_argument("--env", required=True, help=f"benchmark: {', '.join(registered_names())}")
+    p.add_argument("--env", default=None,
+                   help=f"benchmark (required but with --list-config): "
+                        f"{', '.join(registered_names())}")
     p.add_argument("--mode", default="zero_shot",
                    help=f"evaluation: {' or '.join(MODES)} (default zero_shot)")
     p.add_argument("--dataset", default="medium",
@@ -57,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "mean returns per type and task and SAC's record to OUT/datasets.json, "
                         "and stop before the world model")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--list-config", action="store_true",
+                   help="list every --set field (stage.field, type, default, its value in "
+                        "--preset of --env when --env is given, meaning) and exit")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
 
@@ -136,6 +141,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     # argparse's own usage errors already print one line and exit 2.
     args = parser.parse_args(argv)
+    if args.env is None and not args.list_config:
+        parser.error("the following arguments are required: --env")
     with stop_on_sigterm():
         return _run_command(args)
 
@@ -144,6 +151,8 @@ def _run_command(args) -> int:
     from experiments.cli_types import jax_platform_error
     from metadt_jax.configs import resolve
     try:
+        if args.list_config:
+            return _list_config(args)
         platform_error = jax_platform_error()
         if platform_error:
             raise UsageError(platform_error)
@@ -182,6 +191,33 @@ def _run_command(args) -> int:
           f"; results in {os.path.join(out, 'results.json')}")
     print("stage seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in
                                         results["stage_seconds"].items()))
+    return 0
+
+
+def _list_config(args) -> int:
+    """--list-config: one line per field, columns aligned."""
+    import metadt_jax  # noqa: F401  (registers the algorithms and their stages)
+    from metadt_jax.configs.describe import config_fields
+    rows = config_fields(args.env, args.preset, args.algo, args.dataset)
+
+    def show(value) -> str:
+        """JSON; a long list (per-task checkpoint steps) as its first items and its length."""
+        text = json.dumps(value)
+        if isinstance(value, (list, tuple)) and len(text) > 32:
+            text = f"[{', '.join(json.dumps(v) for v in value[:3])}, ... ({len(value)} values)]"
+        return text
+    table = [("field", "type", "default") + ((f"{args.env} {args.preset}",) if args.env else ())
+             + ("meaning",)]
+    for r in rows:
+        table.append((f"{r.stage}.{r.name}", r.type, show(r.default)) +
+                     ((show(r.value),) if args.env else ()) + (r.meaning,))
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]) - 1)]
+    try:
+        for row in table:
+            print("  ".join(c.ljust(w) for c, w in zip(row, widths)) + "  " + row[-1])
+        sys.stdout.flush()
+    except BrokenPipeError:   # `| head`: the reader has all it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

@@ -19,16 +19,22 @@ import numpy as np
 
 import envs
 import metadt_jax.algos  # noqa: F401  (the families register their algorithms on import)
-from metadt_jax.algos.common import FAMILIES, SCORES, Family, FamilyJob, run_seeds, task_data
+from metadt_jax.algos.common import (FAMILIES, SCORES, Family, FamilyJob, ShownEpisode,
+                                     run_seeds, shown_episode, task_data)
 from metadt_jax.cache import dataset_path, model_dir
 from metadt_jax.collect.build_datasets import sac_peak_bytes
 from metadt_jax.collect.data_stage import ensure_datasets, sac_unlearned_tasks
 from metadt_jax.configs import MODES, RunConfig, check_algo
 from metadt_jax.core.errors import ConfigError, NonFiniteError
-from metadt_jax.core.io import write_json
+from metadt_jax.core.io import atomic_path, write_json
 from metadt_jax.core.parallel import data_parallel, device_memory_bytes
 from metadt_jax.core.resumable import LoopOptions
-from metadt_jax.data.dataset import OfflineDataset
+from metadt_jax.data.dataset import OfflineDataset, load_dataset
+from metadt_jax.data.traces import per_task_record
+
+# Beside results.json: the shown evaluation episode of every seed and test task
+# (`ShownEpisode`'s arrays, [S, test task, ...]), what a rendering of them reads.
+EPISODES_FILE = "episodes.npz"
 
 
 def check_output_dir(path: str, flag: str = "--out") -> None:
@@ -114,7 +120,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     check_output_dir(out_dir)
     check_output_dir(cache, "--cache")
     # A run that fails must not leave an earlier run's results under its name.
-    for name in ("results.json", "config.json"):
+    for name in ("results.json", "config.json", EPISODES_FILE):
         if os.path.isfile(os.path.join(out_dir, name)):
             os.remove(os.path.join(out_dir, name))
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
@@ -139,17 +145,28 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
                     seeds, eval_ids, eval_tasks,
                     LoopOptions(None, "", checkpoint_every_s, progress, log_dir), seconds, dp,
                     later_modes)
-    returns, losses, curve = family.train_and_evaluate(job)
+    evaluation, losses, curve = family.train_and_evaluate(job)
+    expert_path = dataset_path(cache, cfg, "expert", env)
+    expert = (dataset if cfg.dataset == "expert" else
+              load_dataset(expert_path, env=env, dataset_type="expert")
+              if os.path.exists(expert_path) else None)
+    shown = jax.tree.map(lambda x: np.asarray(x)[:, :job.n_test], evaluation.shown)
+    record = per_task_record(env, shown.observations, shown.rewards,
+                              shown_episode(cfg.mode, np.shape(evaluation.returns)[-1]),
+                              env.task_split().select(data.test_ids), data.test_ids, dataset,
+                              expert)
     return _write_results(cfg, out_dir, dataset, data.train_ids, data.test_ids, train_eval_ids,
-                          np.asarray(returns), losses, curve, seconds, data.target_return,
-                          dp.n_devices)
+                          np.asarray(evaluation.returns), losses, curve, seconds,
+                          data.target_return, dp.n_devices, record, shown)
 
 
 def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_ids, test_ids,
                    train_eval_ids, returns: np.ndarray, losses, curve, seconds: Dict[str, float],
-                   g_star: float, n_devices: int) -> dict:
+                   g_star: float, n_devices: int, test_tasks: dict, shown: ShownEpisode) -> dict:
     """results.json (and config.json) of a run from its episode returns [S, task, episode]
-    (test tasks first), training-loss curve [n_logs, S] and test-return curve [n_evals, 2, S]."""
+    (test tasks first), training-loss curve [n_logs, S], test-return curve [n_evals, 2, S] and
+    the test tasks' record (`data.traces.per_task_record`); and episodes.npz, every seed's
+    shown test episodes (`ShownEpisode`, leaves [S, test task, ...]), for rendering."""
     seeds = run_seeds(cfg)
     n_seeds = len(seeds)
     if not np.isfinite(returns).all():
@@ -178,6 +195,7 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
         "train_task_ids_evaluated": [int(i) for i in train_eval_ids],
         "target_return": g_star,
         "sac_unlearned_task_ids": sac_unlearned_tasks(dataset),
+        "test_tasks": test_tasks,
         "dataset_return_mean": {
             "train_tasks": float(dataset.episode_returns()[train_ids].mean()),
             "test_tasks": float(dataset.episode_returns()[test_ids].mean())},
@@ -193,6 +211,9 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
     # Outputs are written last and atomically: a failed run leaves no partial results.
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "config.json"), cfg.to_dict())
+    with atomic_path(os.path.join(out_dir, EPISODES_FILE)) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **shown._asdict())
     write_json(os.path.join(out_dir, "results.json"), results)
     return results
 

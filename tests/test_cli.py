@@ -96,7 +96,7 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
     assert trained.seeds == [0, 1] and trained.test_ids.tolist() == [45, 46, 47, 48, 49]
     ids = np.concatenate([trained.test_ids, trained.train_ids[:cfg.eval.train_tasks_evaluated]])
     returns = jax.jit(jax.vmap(trained.evaluator.zero_shot, in_axes=(0, None, 0, None)))(
-        trained.params, trained.tasks(ids), trained.eval_keys, None)     # [S, task, episode]
+        trained.params, trained.tasks(ids), trained.eval_keys, None).returns  # [S, task, ep]
     results = json.load(open(os.path.join(out, "results.json")))
     np.testing.assert_allclose(np.asarray(returns)[:, :5], results["test_episode_returns"],
                                rtol=1e-5)

@@ -30,7 +30,7 @@ RESULT_KEYS = {"env", "mode", "dataset", "algo", "preset", "seed", "seeds", "con
                "train_return_per_seed", "test_task_ids", "train_task_ids_evaluated",
                "target_return", "sac_unlearned_task_ids", "dataset_return_mean",
                "meta_dt_loss_curve", "test_return_curve", "stage_seconds", "device", "devices",
-               "host"}
+               "host", "test_tasks"}
 
 
 def test_info_nce_by_hand():

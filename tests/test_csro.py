@@ -104,11 +104,12 @@ def test_aligned_evaluation_protocol():
     ev = make_td_evaluator(env, ev_cfg, cfg.td, actor, csro.encode_fn(cfg.csro), "uniform")
     tasks = {"goal": jnp.array([[0.5, 0.5], [-0.5, 0.2]])}
     key = jax.random.key(3)
-    few = jax.jit(ev.few_shot)(policy, tasks, key)
+    few = jax.jit(ev.few_shot)(policy, tasks, key).returns
     assert few.shape == (2, 3)
     # Episode 1 = uniform-random actions with the key the protocol gives it.
     k0 = jax.random.split(jax.random.split(key, 2)[0], 3)[0]
-    ep = ev.run_episode(policy, jax.tree.map(lambda x: x[0], tasks), k0, jnp.zeros(()), "uniform")
+    ep = ev.run_episode(policy, jax.tree.map(lambda x: x[0], tasks), k0, jnp.zeros(()),
+                        "uniform").transitions
     np.testing.assert_allclose(few[0, 0], ep.rewards.sum(), rtol=1e-6)
     assert float(jnp.abs(ep.actions).max()) <= env.action_high
     # Episode 2 acts on z of episode 1's transitions.
@@ -119,9 +120,9 @@ def test_aligned_evaluation_protocol():
                         -1)
     z = encoder.apply(policy.encoder, x).mean(0)
     k1 = jax.random.split(jax.random.split(key, 2)[0], 3)[1]
-    ep2 = ev.run_episode(policy, jax.tree.map(lambda x: x[0], tasks), k1, z, "fixed")
+    ep2 = ev.run_episode(policy, jax.tree.map(lambda x: x[0], tasks), k1, z, "fixed").transitions
     np.testing.assert_allclose(few[0, 1], ep2.rewards.sum(), rtol=1e-5)
-    zero = jax.jit(ev.zero_shot)(policy, tasks, key)
+    zero = jax.jit(ev.zero_shot)(policy, tasks, key).returns
     assert zero.shape == (2, 2) and np.all(np.isfinite(np.asarray(zero)))
 
 

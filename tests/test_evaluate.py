@@ -54,8 +54,8 @@ def test_eval_context_equals_training_context(setup):
 def test_zero_and_few_shot_shapes(setup):
     env, _, _, params, ev = setup
     tasks = env.sample_tasks(jax.random.key(3), 3)
-    zs = jax.jit(ev.zero_shot)(params, tasks, jax.random.key(4))
-    fs = jax.jit(ev.few_shot)(params, tasks, jax.random.key(4))
+    zs = jax.jit(ev.zero_shot)(params, tasks, jax.random.key(4)).returns
+    fs = jax.jit(ev.few_shot)(params, tasks, jax.random.key(4)).returns
     assert zs.shape == (3, 2) and fs.shape == (3, 3)
     np.testing.assert_allclose(few_shot_score(fs), fs[:, 1:].mean(1))
 
@@ -68,7 +68,7 @@ def test_first_few_shot_episode_has_no_prompt(setup):
     n = EV.few_shot_episodes
     tasks = env.sample_tasks(jax.random.key(6), 2)
     key = jax.random.key(5)
-    returns = jax.jit(ev.few_shot)(params, tasks, key)                 # [2, n]
+    returns = jax.jit(ev.few_shot)(params, tasks, key).returns         # [2, n]
     for i, task_key in enumerate(jax.random.split(key, 2)):            # few_shot's key split
         task = jax.tree.map(lambda x: x[i], tasks)
         first_key = jax.random.split(task_key, n)[0]

@@ -48,6 +48,25 @@ def few_shot_score(returns: jax.Array) -> jax.Array:
 SCORES = {"zero_shot": lambda r: r.mean(-1), "few_shot": few_shot_score}
 
 
+def shown_episode(mode: str, episodes: int) -> int:
+    """Which evaluation episode of each task a report shows: the first one its score counts
+    (zero-shot: episode 0; few-shot: episode 1, the first with a prompt, when there is one)."""
+    return 1 if mode == "few_shot" and episodes > 1 else 0
+
+
+class ShownEpisode(NamedTuple):
+    """`shown_episode`'s episode of every evaluated task, what the report draws from."""
+    observations: jax.Array   # [task, T + 1, obs_dim] the reset's, then after each step
+    frames: jax.Array         # [task, T + 1, F] env.frame of the same states (MJX: qpos)
+    rewards: jax.Array        # [task, T]
+
+
+class Evaluation(NamedTuple):
+    """What a family's zero- or few-shot evaluation of one seed returns."""
+    returns: jax.Array        # [task, episode]
+    shown: ShownEpisode
+
+
 def check_finite(stage: str, step: int, losses) -> None:
     """Raises NonFiniteError naming the stage and step if any of `losses` is NaN or inf."""
     losses = np.asarray(losses)
@@ -103,9 +122,9 @@ class FamilyJob:
 class Family(NamedTuple):
     """An algorithm family, as `FAMILIES` holds it (its algorithms name it:
     `configs.algorithms.Algorithm.family`)."""
-    # (job) -> (episode returns [S, eval task, episode], training-loss curve [n_logs][S],
-    # test-return curve [n_evals][2][S]).
-    train_and_evaluate: Callable[[FamilyJob], Tuple[np.ndarray, list, list]]
+    # (job) -> (every seed's Evaluation, leaves [S, eval task, ...] as numpy, training-loss
+    # curve [n_logs][S], test-return curve [n_evals][2][S]).
+    train_and_evaluate: Callable[[FamilyJob], Tuple[Evaluation, list, list]]
     # (cfg, env) -> {what: (bytes it holds at once, the config values that set it)}: a rough
     # upper estimate of its largest stages' memory, checked before any work.
     peak_bytes: Callable[[RunConfig, Any], Dict[str, Tuple[float, str]]]
@@ -149,7 +168,8 @@ def cached_stage(directory: str, config_hash: str, target, train: Callable[[Loop
 def mean_test_returns(run_eval: Dict[str, Callable], *args) -> np.ndarray:
     """Each mode's score averaged over the test tasks, for every seed: [2, S] (modes in MODES
     order). run_eval: mode -> the compiled evaluation, called with `args`."""
-    return np.stack([np.asarray(SCORES[m](run_eval[m](*args))).mean(-1) for m in MODES])
+    return np.stack([np.asarray(SCORES[m](run_eval[m](*args).returns)).mean(-1)
+                     for m in MODES])
 
 
 def train_with_curves(stage: str, steps: int, log_every: int, eval_every: int, state,

@@ -9,18 +9,18 @@ from typing import NamedTuple, Tuple
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
     """Per-task SAC (paper Table 4)."""
-    total_steps: int = 2000
+    total_steps: int = 2000        # env steps per task (all its envs together)
     warmup_steps: int = 100        # uniform-random actions before the first update
     save_every: int = 40           # checkpoint frequency (env steps per task)
     # Envs per task stepped in lock step, and gradient updates after each step of them
     # (paper: 1 and 1). total_steps counts env steps per task over all its envs.
     envs_per_task: int = 1
-    updates_per_iteration: int = 1
-    hidden: int = 128
-    batch_size: int = 256
-    lr: float = 3e-4
-    tau: float = 0.005
-    gamma: float = 0.99
+    updates_per_iteration: int = 1  # gradient updates after each lock-step env step
+    hidden: int = 128              # width of the actor and critic hidden layers
+    batch_size: int = 256          # transitions per gradient update
+    lr: float = 3e-4               # Adam learning rate of actor and critics
+    tau: float = 0.005             # Polyak rate of the target critics
+    gamma: float = 0.99            # discount
     alpha: float = 0.2             # fixed entropy coefficient
     score_episodes: int = 10       # episodes scoring each checkpoint
     random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
@@ -36,7 +36,7 @@ HASH_OMITS_DEFAULT = "hash_omits_default"
 
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
-    episodes_per_task: int = 100
+    episodes_per_task: int = 100   # episodes of each dataset type per task
     # The Medium rule. With `medium_checkpoint_steps` empty: per task, the checkpoint whose
     # normalised return (R - R_random) / (R_expert - R_random) is nearest the middle of
     # [medium_low, medium_high], in range first (the paper's "one-third to one-half score of an
@@ -44,9 +44,11 @@ class DatasetConfig:
     # checkpoint at these env steps: one step for every task, or one per task (task ids
     # 0..n-1), as the original's get_datasets.py fixes them per env (the paper presets).
     medium_low: float = 1 / 3
-    medium_high: float = 1 / 2
+    medium_high: float = 1 / 2     # upper end of the Medium rule's normalised range
+    # Fixed Medium checkpoints (env steps): see medium_low; [] = the normalised rule.
     medium_checkpoint_steps: Tuple[int, ...] = dataclasses.field(
         default=(), metadata={HASH_OMITS_DEFAULT: True})
+    # Share of Expert episodes in the Mixed data (the rest are Medium).
     mixed_expert_fraction: float = 0.3
     # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
     # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
@@ -61,39 +63,37 @@ class WorldModelConfig:
     """Context-aware world model (paper Sec. 4.1, App. D)."""
     context_horizon: int = 4       # h
     input_embed_dim: int = 16      # Linear -> 16 per input of the context encoder
-    gru_hidden: int = 128
+    gru_hidden: int = 128          # hidden size of the context encoder GRU
     latent_dim: int = 16           # dim of z
-    decoder_hidden: int = 128
-    decoder_layers: int = 2
+    decoder_hidden: int = 128      # width of the reward / transition decoders
+    decoder_layers: int = 2        # hidden layers of each decoder
     decoders: str = "both"         # paper: both; original: one per env ("reward"|"transition")
     reward_uses_next_state: bool = True   # App. D and original: R(s, a, s', z)
     # Standardise states and rewards inside the model with training-task statistics (the
     # paper does not say; the original feeds raw values: False).
     normalize: bool = True
-    lr: float = 1e-3
-    batch_size: int = 128
-    steps: int = 20000
-    grad_clip: float = 1.0
+    lr: float = 1e-3               # Adam learning rate
+    batch_size: int = 128          # context windows per step
+    steps: int = 20000             # training steps (Alg. 1)
+    grad_clip: float = 1.0         # global gradient-norm clip
     valid_every: int = 1000        # model selection on held-out episodes of TRAINING tasks
-    valid_fraction: float = 0.1
-
-
+    valid_fraction: float = 0.1    # share of training-task episodes held out for validation
 @dataclasses.dataclass(frozen=True)
 class MetaDTConfig:
     """Causal transformer and its training (paper Sec. 4.3, App. D, Table 6)."""
     seq_len: int = 8               # K
     prompt_len: int = 3            # k
-    n_layers: int = 3
-    n_heads: int = 1
-    d_model: int = 128
-    mlp_dim: int = 512
-    dropout: float = 0.1
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    warmup_steps: int = 10000
-    grad_clip: float = 0.25
-    batch_size: int = 128
-    steps: int = 100000
+    n_layers: int = 3              # transformer blocks
+    n_heads: int = 1               # attention heads per block
+    d_model: int = 128             # token embedding width
+    mlp_dim: int = 512             # hidden width of each block MLP
+    dropout: float = 0.1           # dropout rate (embeddings, attention, MLP)
+    lr: float = 1e-4               # AdamW peak learning rate
+    weight_decay: float = 1e-4     # AdamW weight decay
+    warmup_steps: int = 10000      # linear learning-rate warm-up steps
+    grad_clip: float = 0.25        # global gradient-norm clip
+    batch_size: int = 128          # training windows per step
+    steps: int = 100000            # training steps (Alg. 2)
     use_context: bool = True       # z tokens from the frozen context encoder
     use_prompt: bool = True        # 3-token-per-step prompt prefix
     z_layout: str = "token"        # paper: own z token (3k + 4K tokens); original: "fused"
@@ -105,13 +105,11 @@ class MetaDTConfig:
     # The return slot of each step: return-to-go (DT) or Generalized DT's normalised histogram
     # of future rewards over `histogram_bins` bins of the training-task reward range.
     return_token: str = "rtg"
-    histogram_bins: int = 30
+    histogram_bins: int = 30       # bins of Generalized DT's future-reward histogram
     prompt_dropout: float = 0.2    # fraction of training samples without prompt (for zero-shot)
     no_prompt_steps: int = 0       # original: the first 20k steps train without a prompt
     compute_dtype: str = "float32"  # "bfloat16": mixed-precision blocks (float32 params)
-    log_every: int = 1000
-
-
+    log_every: int = 1000          # steps per logged loss (and per resumable chunk)
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     zero_shot_episodes: int = 5    # independent episodes per test task

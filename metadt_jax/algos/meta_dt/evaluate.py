@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.base import Env
+from metadt_jax.algos.common import Evaluation, ShownEpisode, shown_episode
 from metadt_jax.algos.meta_dt.inputs import prompt_segment, return_shape, step_window
 from metadt_jax.algos.meta_dt.prompt import prompt_window_sums, select_prompt_start
 from metadt_jax.configs import EvalConfig, MetaDTConfig, WorldModelConfig
@@ -48,11 +49,16 @@ class Episode(NamedTuple):
     rewards: jax.Array            # [T]
     next_observations: jax.Array  # [T, obs_dim]
     z: jax.Array                  # [T, latent] the task representation used at each step
+    frames: jax.Array             # [T + 1, F] env.frame after the reset and after each step
+
+    def shown(self) -> ShownEpisode:
+        return ShownEpisode(jnp.concatenate([self.observations[:1], self.next_observations]),
+                            self.frames, self.rewards)
 
 
 class Evaluator(NamedTuple):
-    zero_shot: Callable      # (params, tasks, key, demos) -> returns [n_tasks, episodes]
-    few_shot: Callable       # (params, tasks, key, demos) -> returns [n_tasks, episodes]
+    zero_shot: Callable      # (params, tasks, key, demos) -> Evaluation ([n_tasks, ...])
+    few_shot: Callable       # (params, tasks, key, demos) -> Evaluation ([n_tasks, ...])
     run_episode: Callable    # (params, task, key, bank) -> Episode
     empty_bank: Callable     # (n) -> DemoBank with room for n episodes
     demo_bank: Callable      # (params, observations, actions, rewards) -> DemoBank
@@ -78,7 +84,9 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         state = env.reset(k_reset, task)
         bufs = dict(obs=jnp.zeros((T + 1, env.obs_dim)), act=jnp.zeros((T, env.act_dim)),
                     rew=jnp.zeros(T), rtg=jnp.zeros((T,) + return_shape(dt_cfg)),
-                    z=jnp.zeros((T, latent)))
+                    z=jnp.zeros((T, latent)),
+                    frames=jnp.zeros((T + 1,) + env.frame(state).shape).at[0].set(
+                        env.frame(state)))
         has_bank = bank.count > 0
         # Generalized DT: one reference trajectory per episode.
         reference = jax.random.randint(k_reference, (), 0, jnp.maximum(bank.count, 1))
@@ -122,12 +130,14 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             action = transformer.apply(params.transformer, main, prompt, prompt_on)[-1] * high
             next_state = env.step(state, action)
             bufs = dict(obs=obs.at[t + 1].set(next_state.obs), act=bufs["act"].at[t].set(action),
-                        rew=bufs["rew"].at[t].set(next_state.reward), rtg=rtg, z=z)
+                        rew=bufs["rew"].at[t].set(next_state.reward), rtg=rtg, z=z,
+                        frames=bufs["frames"].at[t + 1].set(env.frame(next_state)))
             return (next_state, bufs, achieved + next_state.reward), None
 
         (_, bufs, _), _ = jax.lax.scan(step, (state, bufs, 0.0),
                                        (jnp.arange(T), jax.random.split(k_steps, T)))
-        return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"])
+        return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"],
+                       bufs["frames"])
 
     def prompt_trajectory(bank: DemoBank, key) -> jax.Array:
         """Index of the stored trajectory a prompt comes from: uniform over the bank's
@@ -167,41 +177,50 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                         bank.window_sums.at[i].set(sums),
                         bank.returns.at[i].set(ep.rewards.sum()), i + 1)
 
-    def independent_episodes(params, tasks, key, n, banks) -> jax.Array:
+    def independent_episodes(params, tasks, key, n, banks, mode: str) -> Evaluation:
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
         keys = jax.random.split(key, (n_tasks, n))
-        per_task = lambda task, ks, bank: jax.vmap(
-            lambda kk: run_episode(params, task, kk, bank).rewards.sum())(ks)
-        return jax.vmap(per_task)(tasks, keys, banks)
+        shown = shown_episode(mode, n)
 
-    def zero_shot(params: PolicyParams, tasks, key, demos=None) -> jax.Array:
+        def per_task(task, ks, bank):
+            # The shown episode is one of the vmapped ones, not a rerun.
+            episodes = jax.vmap(lambda kk: run_episode(params, task, kk, bank))(ks)
+            return (episodes.rewards.sum(-1),
+                    jax.tree.map(lambda x: x[shown], episodes).shown())
+        return Evaluation(*jax.vmap(per_task)(tasks, keys, banks))
+
+    def zero_shot(params: PolicyParams, tasks, key, demos=None) -> Evaluation:
         """Alg. 5: nothing from the test task beforehand (demos are ignored); returns
-        [n_tasks, zero_shot_episodes]."""
+        [n_tasks, zero_shot_episodes] returns and each task's episode 0."""
         del demos
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
         banks = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_tasks,) + x.shape), empty_bank(1))
-        return independent_episodes(params, tasks, key, eval_cfg.zero_shot_episodes, banks)
+        return independent_episodes(params, tasks, key, eval_cfg.zero_shot_episodes, banks,
+                                    "zero_shot")
 
-    def few_shot(params: PolicyParams, tasks, key, demos=None) -> jax.Array:
+    def few_shot(params: PolicyParams, tasks, key, demos=None) -> Evaluation:
         """Alg. 4: episodes in sequence, each finished one joins D_demo; returns
-        [n_tasks, few_shot_episodes] (episode 0 runs with an empty D_demo, i.e. no prompt).
+        [n_tasks, few_shot_episodes] returns (episode 0 runs with an empty D_demo, i.e. no
+        prompt) and each task's `shown_episode`.
         With `demos` (Prompt-DT, Generalized DT: each task's expert trajectories as
         observations/actions/rewards [n_tasks, N, T, ...]) the episodes are independent and
         every one is prompted from (or references) the demonstrations."""
         n = eval_cfg.few_shot_episodes
         if demos is not None:
             banks = jax.vmap(lambda o, a, r: demo_bank(params, o, a, r))(*demos)
-            return independent_episodes(params, tasks, key, n, banks)
+            return independent_episodes(params, tasks, key, n, banks, "few_shot")
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+        shown = shown_episode("few_shot", n)
 
         def per_task(task, key):
             def episode(bank, kk):
                 ep = run_episode(params, task, kk, bank)
-                return add_to_bank(params, bank, ep), ep.rewards.sum()
-            _, returns = jax.lax.scan(episode, empty_bank(n), jax.random.split(key, n))
-            return returns
+                return add_to_bank(params, bank, ep), (ep.rewards.sum(), ep.shown())
+            _, (returns, episodes) = jax.lax.scan(episode, empty_bank(n),
+                                                  jax.random.split(key, n))
+            return returns, jax.tree.map(lambda x: x[shown], episodes)
 
-        return jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks))
+        return Evaluation(*jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks)))
 
     return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank)
 

@@ -296,11 +296,11 @@ def train_and_evaluate(job: FamilyJob):
 
     t0 = time.perf_counter()
     wait_for(f"evaluation {cfg.mode}")
-    returns = np.asarray(run_eval[cfg.mode](policy_of(dt_params, wm_params), eval_tasks,
-                                            eval_keys, demos))
+    evaluation = jax.tree.map(np.asarray, run_eval[cfg.mode](
+        policy_of(dt_params, wm_params), eval_tasks, eval_keys, demos))
     job.seconds["evaluation"] = time.perf_counter() - t0
     wait_for(*[f"evaluation {m}" for m in job.later_modes])   # in the XLA cache on return
-    return returns, dt_meta["loss_curve"], dt_meta["test_return_curve"]
+    return evaluation, dt_meta["loss_curve"], dt_meta["test_return_curve"]
 
 
 class TrainedPolicy(NamedTuple):
@@ -310,7 +310,7 @@ class TrainedPolicy(NamedTuple):
         trained = load_trained(resolve("point_robot", "paper", num_seeds=5), cache="cache")
         tasks = trained.tasks(trained.test_ids)
         returns = jax.jit(jax.vmap(trained.evaluator.zero_shot, in_axes=(0, None, 0, None)))(
-            trained.params, tasks, trained.eval_keys, None)  # [S, task, episode]
+            trained.params, tasks, trained.eval_keys, None).returns  # [S, task, episode]
 
     `demos` is that last argument (None but for Prompt-DT's and Generalized DT's few-shot,
     which read the evaluated tasks' expert trajectories): `expert_demos(cfg, env, cache, ids)`.

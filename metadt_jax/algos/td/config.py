@@ -22,10 +22,10 @@ class TDConfig:
     """TD3+BC (Fujimoto & Gu 2021) on [s, z], the offline actor-critic of both baselines (the
     originals use SAC / BRAC; TD3+BC is the simpler offline learner), and the aligned test-time
     protocol (Meta-DT paper Sec. 5.2)."""
-    hidden: int = 256
+    hidden: int = 256              # width of actor and critic hidden layers
     layers: int = 2                # hidden layers of the actor and of each critic
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
+    actor_lr: float = 3e-4         # Adam learning rate of the actor
+    critic_lr: float = 3e-4        # Adam learning rate of the critics
     batch_size: int = 256          # transitions per critic step: meta_batch tasks x the rest
     meta_batch: int = 16           # tasks per step, each with its own context (originals: 16)
     # Transitions of a training context: random transitions of the batch task's offline data,
@@ -33,13 +33,13 @@ class TDConfig:
     # aligned zero-shot setting starts every episode with).
     context_size: int = 20
     steps: int = 100000            # critic steps; the actor steps every policy_freq of them
-    gamma: float = 0.99
-    tau: float = 0.005
+    gamma: float = 0.99            # discount
+    tau: float = 0.005             # Polyak rate of the target networks
     alpha: float = 2.5             # TD3+BC's lambda = alpha / mean|Q|
     policy_noise: float = 0.2      # target policy smoothing (actions in [-1, 1])
-    noise_clip: float = 0.5
-    policy_freq: int = 2
-    log_every: int = 1000
+    noise_clip: float = 0.5        # clip of the target policy smoothing noise
+    policy_freq: int = 2           # critic steps per actor step
+    log_every: int = 1000          # steps per logged loss (and per resumable chunk)
     # Aligned zero-shot: z_t from the agent's own last h transitions of the current episode,
     # as Meta-DT's h-step context (paper h = 4); 0 = every earlier step of the episode.
     context_horizon: int = 4
@@ -49,30 +49,30 @@ class TDConfig:
 class CORROConfig:
     """CORRO (Yuan & Lu 2022): a transition encoder trained with InfoNCE against negatives that
     share the anchor's (s, a), then frozen while the actor-critic learns on [s, z]."""
-    latent_dim: int = 5
-    hidden: int = 64
-    layers: int = 2
-    lr: float = 3e-4
+    latent_dim: int = 5            # dim of z
+    hidden: int = 64               # width of the encoder hidden layers
+    layers: int = 2                # encoder hidden layers
+    lr: float = 3e-4               # Adam learning rate of the encoder
     batch_size: int = 64           # anchors (each with one positive)
     negatives: int = 16            # negatives per anchor
-    temperature: float = 0.1
+    temperature: float = 0.1       # InfoNCE temperature
     # Where negatives' (r, s') come from: "noise" (reward / transition randomisation) or
     # "model" (a conditional VAE of (r, s') given (s, a) fitted on all training tasks).
     negative_source: str = "model"
     # Randomisation noise in units of the training-task standard deviation of the reward and
     # of each state dimension (the original adds N(0, 0.5^2) to raw Point-Robot rewards).
     reward_noise_std: float = 1.0
-    state_noise_std: float = 0.0
-    steps: int = 200000
-    log_every: int = 1000
+    state_noise_std: float = 0.0   # state randomisation noise (x each dimension's std)
+    steps: int = 200000            # encoder training steps
+    log_every: int = 1000          # steps per logged loss
     # The generative model (negative_source="model"; CORRO relabel_model_config).
     model_latent: int = 5
-    model_hidden: int = 64
-    model_layers: int = 1
+    model_hidden: int = 64         # hidden width of the negatives' CVAE
+    model_layers: int = 1          # hidden layers of the CVAE
     model_beta: float = 0.2        # weight of the KL term
-    model_lr: float = 3e-4
-    model_batch_size: int = 128
-    model_steps: int = 70000
+    model_lr: float = 3e-4         # Adam learning rate of the CVAE
+    model_batch_size: int = 128    # transitions per CVAE step
+    model_steps: int = 70000       # CVAE training steps
     # Few-shot episode 1 (its context for the next ones): CORRO collects it "with an arbitrary
     # policy"; "policy" = its own policy with in-episode context, "uniform" = random actions.
     exploration: str = "policy"
@@ -83,13 +83,13 @@ class CSROConfig:
     """CSRO (Gao et al. 2023): a context encoder trained with FOCAL's distance-metric loss and a
     CLUB upper bound of I(z; (s, a)) against a variational q(z | s, a), jointly with (but not
     through) the actor-critic."""
-    latent_dim: int = 20
-    hidden: int = 200
-    layers: int = 3
-    lr: float = 3e-4
-    club_hidden: int = 200
-    club_layers: int = 3
-    club_lr: float = 3e-4
+    latent_dim: int = 20           # dim of z
+    hidden: int = 200              # width of the encoder hidden layers
+    layers: int = 3                # encoder hidden layers
+    lr: float = 3e-4               # Adam learning rate of the encoder
+    club_hidden: int = 200         # width of the variational q(z | s, a)
+    club_layers: int = 3           # hidden layers of q(z | s, a)
+    club_lr: float = 3e-4          # Adam learning rate of q(z | s, a)
     dml_weight: float = 10.0       # CSRO z_loss_weight
     # Weight of our CLUB estimate (Gaussian log-likelihoods summed over z's dimensions). The
     # original's club_loss_weight 25 multiplies the mean over z's dimensions of the quadratic

@@ -201,8 +201,8 @@ def register_td_baseline(name: str, config_cls: type, build_stages: Callable,
 
 def train_and_evaluate(job: FamilyJob):
     """Trains (or loads) every stage of job.cfg.algo for all seeds and evaluates in cfg.mode
-    on the job's tasks (the test tasks then the evaluated training tasks). Returns (episode
-    returns [S, task, episode], critic loss per log interval [n_logs, S], test returns along
+    on the job's tasks (the test tasks then the evaluated training tasks). Returns (every
+    seed's Evaluation [S, task, ...], critic loss per log interval [n_logs, S], test returns along
     training [n_evals, 2, S]); fills job.seconds per stage."""
     cfg, env, seeds = job.cfg, job.env, job.seeds
     if job.dp.n_devices > 1:
@@ -243,9 +243,9 @@ def train_and_evaluate(job: FamilyJob):
 
     t0 = time.perf_counter()
     policy = policy._replace(stats=stats)
-    returns = np.asarray(run_eval[cfg.mode](policy, job.eval_tasks, eval_keys))
+    evaluation = jax.tree.map(np.asarray, run_eval[cfg.mode](policy, job.eval_tasks, eval_keys))
     job.seconds["evaluation"] = time.perf_counter() - t0
-    return returns, meta["loss_curve"], meta["test_return_curve"]
+    return evaluation, meta["loss_curve"], meta["test_return_curve"]
 
 
 def peak_bytes(cfg: RunConfig, env) -> Dict[str, Tuple[float, str]]:

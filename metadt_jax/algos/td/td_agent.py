@@ -27,6 +27,7 @@ import numpy as np
 import optax
 
 from envs.base import Env
+from metadt_jax.algos.common import Evaluation, ShownEpisode, shown_episode
 from metadt_jax.algos.td.config import TDConfig
 from metadt_jax.algos.td.networks import Actor, TwinCritic
 from metadt_jax.configs import EvalConfig
@@ -238,10 +239,20 @@ class TDEpisode(NamedTuple):
     next_observations: jax.Array  # [T, obs_dim]
 
 
+class TDRollout(NamedTuple):
+    transitions: TDEpisode        # what the encoder reads
+    frames: jax.Array             # [T + 1, F] env.frame after the reset and after each step
+
+    def shown(self) -> ShownEpisode:
+        t = self.transitions
+        return ShownEpisode(jnp.concatenate([t.observations[:1], t.next_observations]),
+                            self.frames, t.rewards)
+
+
 class TDEvaluator(NamedTuple):
-    zero_shot: Callable     # (policy, tasks, key, demos=None) -> returns [n_tasks, episodes]
-    few_shot: Callable      # (policy, tasks, key, demos=None) -> returns [n_tasks, episodes]
-    run_episode: Callable   # (policy, task, key, z, mode) -> TDEpisode
+    zero_shot: Callable     # (policy, tasks, key, demos=None) -> Evaluation ([n_tasks, ...])
+    few_shot: Callable      # (policy, tasks, key, demos=None) -> Evaluation ([n_tasks, ...])
+    run_episode: Callable   # (policy, task, key, z, mode) -> TDRollout
 
 
 def make_td_evaluator(env: Env, eval_cfg: EvalConfig, td_cfg: TDConfig, actor: Actor,
@@ -255,16 +266,17 @@ def make_td_evaluator(env: Env, eval_cfg: EvalConfig, td_cfg: TDConfig, actor: A
         e = encode(policy.encoder, features(policy.stats, obs, act, rew, nxt))
         return masked_mean(e, mask)
 
-    def run_episode(policy: TDPolicy, task, key, z_fixed, mode: str) -> TDEpisode:
+    def run_episode(policy: TDPolicy, task, key, z_fixed, mode: str) -> TDRollout:
         """mode "own": z_t from the last h transitions of this episode; "fixed": z_fixed
         throughout; "uniform": uniform-random actions (z unused)."""
         k_reset, k_steps = jax.random.split(key)
         state = env.reset(k_reset, task)
         bufs = TDEpisode(jnp.zeros((T, env.obs_dim)), jnp.zeros((T, env.act_dim)),
                          jnp.zeros(T), jnp.zeros((T, env.obs_dim)))
+        frames = jnp.zeros((T + 1,) + env.frame(state).shape).at[0].set(env.frame(state))
 
         def step(carry, inputs):
-            state, bufs = carry
+            state, bufs, frames = carry
             t, k = inputs
             if mode == "own":
                 idx = t - h + jnp.arange(h)          # steps t-h .. t-1 of this episode
@@ -283,30 +295,37 @@ def make_td_evaluator(env: Env, eval_cfg: EvalConfig, td_cfg: TDConfig, actor: A
             bufs = TDEpisode(bufs.observations.at[t].set(state.obs),
                              bufs.actions.at[t].set(action), bufs.rewards.at[t].set(nxt.reward),
                              bufs.next_observations.at[t].set(nxt.obs))
-            return (nxt, bufs), None
+            return (nxt, bufs, frames.at[t + 1].set(env.frame(nxt))), None
 
-        (_, bufs), _ = jax.lax.scan(step, (state, bufs),
-                                    (jnp.arange(T), jax.random.split(k_steps, T)))
-        return bufs
+        (_, bufs, frames), _ = jax.lax.scan(step, (state, bufs, frames),
+                                            (jnp.arange(T), jax.random.split(k_steps, T)))
+        return TDRollout(bufs, frames)
 
-    def zero_shot(policy: TDPolicy, tasks, key, demos=None) -> jax.Array:
+    def zero_shot(policy: TDPolicy, tasks, key, demos=None) -> Evaluation:
         del demos
+        n = eval_cfg.zero_shot_episodes
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
-        keys = jax.random.split(key, (n_tasks, eval_cfg.zero_shot_episodes))
+        keys = jax.random.split(key, (n_tasks, n))
         z0 = jnp.zeros(())   # unused in mode "own"
-        per_task = lambda task, ks: jax.vmap(
-            lambda kk: run_episode(policy, task, kk, z0, "own").rewards.sum())(ks)
-        return jax.vmap(per_task)(tasks, keys)
+        shown = shown_episode("zero_shot", n)
 
-    def few_shot(policy: TDPolicy, tasks, key, demos=None) -> jax.Array:
+        def per_task(task, ks):
+            episodes = jax.vmap(lambda kk: run_episode(policy, task, kk, z0, "own"))(ks)
+            return (episodes.transitions.rewards.sum(-1),
+                    jax.tree.map(lambda x: x[shown], episodes).shown())
+        return Evaluation(*jax.vmap(per_task)(tasks, keys))
+
+    def few_shot(policy: TDPolicy, tasks, key, demos=None) -> Evaluation:
         del demos
         n = eval_cfg.few_shot_episodes
         n_tasks = jax.tree.leaves(tasks)[0].shape[0]
         first = "uniform" if exploration == "uniform" else "own"
+        shown = shown_episode("few_shot", n)
 
         def per_task(task, key):
             keys = jax.random.split(key, n)
-            ep = run_episode(policy, task, keys[0], jnp.zeros(()), first)
+            rollout = run_episode(policy, task, keys[0], jnp.zeros(()), first)
+            ep = rollout.transitions
             # Every transition of the finished episodes, [n * T, ...] with a mask.
             bank = jax.tree.map(lambda x: jnp.zeros((n * T,) + x.shape[1:]).at[:T].set(x), ep)
             mask = jnp.arange(n * T) < T
@@ -315,15 +334,20 @@ def make_td_evaluator(env: Env, eval_cfg: EvalConfig, td_cfg: TDConfig, actor: A
                 bank, mask = carry
                 i, kk = inputs
                 z = z_of(policy, *bank, mask)
-                e = run_episode(policy, task, kk, z, "fixed")
+                r = run_episode(policy, task, kk, z, "fixed")
+                e = r.transitions
                 bank = jax.tree.map(
                     lambda b, x: jax.lax.dynamic_update_slice_in_dim(b, x, i * T, 0), bank, e)
                 mask = mask | ((jnp.arange(n * T) >= i * T) & (jnp.arange(n * T) < (i + 1) * T))
-                return (bank, mask), e.rewards.sum()
+                return (bank, mask), (e.rewards.sum(), r.shown())
 
-            _, later = jax.lax.scan(episode, (bank, mask), (jnp.arange(1, n), keys[1:]))
-            return jnp.concatenate([ep.rewards.sum()[None], later])
+            _, (later, episodes) = jax.lax.scan(episode, (bank, mask),
+                                                (jnp.arange(1, n), keys[1:]))
+            every = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), rollout.shown(),
+                                 episodes)
+            return (jnp.concatenate([ep.rewards.sum()[None], later]),
+                    jax.tree.map(lambda x: x[shown], every))
 
-        return jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks))
+        return Evaluation(*jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks)))
 
     return TDEvaluator(zero_shot, few_shot, run_episode)

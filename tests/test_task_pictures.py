@@ -1,0 +1,200 @@
+"""experiments.report's per-task pictures of smoke-preset runs of Point-Robot and Cheetah-Vel:
+each PNG is valid, of the size its JSON states, not blank, and draws exactly what the run's
+results.json records (per-task returns, reference returns, episode traces); and Cheetah-Vel's
+episode pages (brax's viewer) hold the shown episode's every frame and the model's bodies."""
+import base64
+import json
+import os
+import re
+import shutil
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import envs
+from experiments.episode_pages import body_poses
+from experiments.page_screenshot import local_page
+from experiments.report import build_report, main
+from metadt_jax.algos.common import SCORES
+from metadt_jax.cache import data_stage_hash, dataset_path
+from metadt_jax.configs import resolve
+from metadt_jax.data.dataset import make_dataset, save_dataset
+from metadt_jax.pipeline import EPISODES_FILE, run
+
+
+def _synthetic_datasets(cfg, env, cache, seed=0):
+    """The three datasets of cfg in `cache`, made here (random states, rewards per task), with
+    the data stage's record of R_random and the Expert's score: the run skips SAC."""
+    rng = np.random.default_rng(seed)
+    n_tasks, n_ep, T = env.n_train_tasks + env.n_test_tasks, cfg.data.episodes_per_task, \
+        env.episode_len
+    sac = {"random_return": rng.uniform(-400, -300, n_tasks).tolist(),
+           "expert_return": rng.uniform(-60, -20, n_tasks).tolist()}
+    for i, kind in enumerate(("medium", "expert", "mixed")):
+        states = rng.normal(size=(n_tasks, n_ep, T + 1, env.obs_dim)).astype(np.float32)
+        arrays = {"observations": states[:, :, :-1], "next_observations": states[:, :, 1:],
+                  "actions": rng.uniform(-1, 1, (n_tasks, n_ep, T, env.act_dim)),
+                  "rewards": rng.normal(-1.0 + 0.5 * i, 0.3, (n_tasks, n_ep, T)),
+                  "terminals": np.zeros((n_tasks, n_ep, T), bool)}
+        data = make_dataset(arrays, env=env, dataset_type=kind,
+                            split_json=env.task_split().to_json(),
+                            generator={"hash": data_stage_hash(env, cfg.sac, cfg.data)},
+                            extra={"sac": sac})
+        path = dataset_path(cache, cfg, kind, env)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        save_dataset(path, data)
+
+
+@pytest.fixture(scope="module")
+def cheetah_run(tmp_path_factory):
+    """A Cheetah-Vel smoke-preset run, two seeds, few-shot, on data made here."""
+    root = tmp_path_factory.mktemp("cheetah")
+    cfg = resolve("cheetah_vel", "smoke", mode="few_shot", num_seeds=2)
+    env = envs.make("cheetah_vel")
+    _synthetic_datasets(cfg, env, str(root / "cache"))
+    results = run(cfg, str(root / "run"), cache=str(root / "cache"), progress=False)
+    return str(root / "run"), results
+
+
+@pytest.fixture(scope="module")
+def point_robot_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("point")
+    cfg = resolve("point_robot", "smoke", num_seeds=2)
+    _synthetic_datasets(cfg, envs.make("point_robot"), str(root / "cache"), seed=1)
+    results = run(cfg, str(root / "run"), cache=str(root / "cache"), progress=False)
+    return str(root / "run"), results
+
+
+def _png_size(path):
+    with open(path, "rb") as f:
+        head = f.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR"
+    return struct.unpack(">II", head[16:24])
+
+
+def _check_pictures(run_dir, results, series):
+    report = build_report(run_dir)
+    stem = os.path.join(run_dir, "tasks", f"{results['env']}-medium-meta_dt-{results['mode']}")
+    drawn = {}
+    for kind in ("returns", "traces"):
+        png, meta = f"{stem}-{kind}.png", f"{stem}-{kind}.json"
+        assert os.path.relpath(png, run_dir) in report
+        drawn[kind] = json.load(open(meta))
+        assert _png_size(png) == (drawn[kind]["width"], drawn[kind]["height"])
+        pixels = np.asarray(Image.open(png).convert("RGB"))
+        assert pixels.shape == (drawn[kind]["height"], drawn[kind]["width"], 3)
+        assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10   # not blank
+    record = results["test_tasks"]
+    returns = drawn["returns"]
+    assert returns["task_ids"] == results["test_task_ids"]
+    assert returns["per_task"] == results["test_return_per_task"]
+    per_seed = np.asarray(SCORES[results["mode"]](np.asarray(results["test_episode_returns"])))
+    np.testing.assert_allclose(returns["per_seed"], per_seed)
+    np.testing.assert_allclose(np.mean(returns["per_seed"], 0), results["test_return_per_task"],
+                               rtol=1e-6)
+    for key in ("data_return", "expert_return", "random_return"):
+        assert returns[key] == record[key] and len(record[key]) == len(results["test_task_ids"])
+    traces = drawn["traces"]
+    assert list(traces["agent"]) == series
+    for key in ("agent", "agent_reward", "targets", "data", "expert", "episode"):
+        assert traces[key] == record["traces"][key]
+    # The traced episodes are those evaluated: seed s, task i, episode `episode`.
+    with np.load(os.path.join(run_dir, EPISODES_FILE)) as f:
+        rewards = f["rewards"]                                    # [S, task, T]
+    episode = results["test_episode_returns"]
+    np.testing.assert_allclose(rewards.sum(-1), np.asarray(episode)[:, :, traces["episode"]],
+                               rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(traces["agent_reward"], rewards, rtol=1e-4, atol=1e-5)
+    return drawn
+
+
+def test_point_robot_pictures(point_robot_run, tmp_path):
+    run_dir, results = point_robot_run
+    drawn = _check_pictures(run_dir, results, ["position"])
+    assert drawn["traces"]["episode"] == 0                          # zero-shot: episode 0
+    paths = np.asarray(drawn["traces"]["agent"]["position"])      # [S, task, T + 1, 2]
+    assert paths.shape == (2, 5, 21, 2) and np.all(paths[:, :, 0] == 0)   # from the origin
+    goals = envs.make("point_robot").task_split().select(results["test_task_ids"])["goal"]
+    np.testing.assert_allclose(drawn["traces"]["targets"]["position"], goals)
+    # The agent's last step's reward is minus its final distance to the goal.
+    final = np.linalg.norm(paths[:, :, -1] - goals, axis=-1)
+    np.testing.assert_allclose(np.asarray(drawn["traces"]["agent_reward"])[:, :, -1], -final,
+                               rtol=1e-4)   # both rounded to 5 significant digits
+
+
+def test_cheetah_vel_pictures_and_no_video_without_gl(cheetah_run, tmp_path, capsys,
+                                                      monkeypatch):
+    run_dir, results = cheetah_run
+    drawn = _check_pictures(run_dir, results, ["forward velocity"])
+    assert drawn["traces"]["episode"] == 1                          # few-shot: first prompted
+    targets = envs.make("cheetah_vel").task_split().select(results["test_task_ids"])["velocity"]
+    np.testing.assert_allclose(drawn["traces"]["targets"]["forward velocity"], targets)
+    # episodes.npz holds qpos per step (frames) for rendering: [S, task, T + 1, nq].
+    with np.load(os.path.join(run_dir, EPISODES_FILE)) as f:
+        assert f["frames"].shape == (2, 5, 201, 9)
+        velocity = np.asarray(drawn["traces"]["agent"]["forward velocity"])
+        np.testing.assert_allclose(velocity, f["observations"][..., 8], rtol=1e-4, atol=1e-4)
+    # --video without an OpenGL backend: one line, and the report is still written.
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    os.remove(copy / "report.md")
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    assert main([str(copy), "--video"]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith("[report] videos skipped: no MuJoCo OpenGL "
+                                               "backend here (MUJOCO_GL=no-such-backend"), err
+    assert os.path.exists(copy / "report.md") and not os.path.exists(copy / "videos")
+
+
+def _page_system(path):
+    """The system JSON a brax viewer page embeds (base64 of zlib-compressed JSON)."""
+    page = open(path).read()
+    encoded = re.search(r'var system = "([A-Za-z0-9+/=]+)"', page)[1]
+    return json.loads(zlib.decompress(base64.b64decode(encoded)))
+
+
+def test_cheetah_vel_episode_pages(cheetah_run):
+    run_dir, results = cheetah_run
+    report = build_report(run_dir)
+    env = envs.make("cheetah_vel")
+    bodies = [env.mj_model.body(i).name for i in range(1, env.mj_model.nbody)]
+    with np.load(os.path.join(run_dir, EPISODES_FILE)) as f:
+        frames = f["frames"]                                       # [S, task, T + 1, nq]
+    for i, task_id in enumerate(results["test_task_ids"]):
+        rel = f"pages/cheetah_vel-medium-meta_dt-few_shot-task{task_id}.html"
+        assert f"]({rel})" in report
+        system = _page_system(os.path.join(run_dir, rel))
+        assert system["link_names"] == bodies
+        assert set(system["geoms"]) == {"world", *bodies}
+        states = system["states"]["x"]
+        assert len(states) == frames.shape[2] == env.episode_len + 1   # every frame
+        pos, rot = body_poses(env.mj_model, frames[0, i])
+        np.testing.assert_allclose([s["pos"] for s in states], pos, atol=1e-6)
+        np.testing.assert_allclose([s["rot"] for s in states], rot, atol=1e-6)
+        # The torso moves as the recorded root coordinate (qpos[0]: x) does.
+        np.testing.assert_allclose(pos[:, 0, 0] - pos[0, 0, 0],
+                                   frames[0, i, :, 0] - frames[0, i, 0, 0], atol=1e-5)
+
+
+def test_page_assets_rewritten_to_local_copies(cheetah_run, tmp_path):
+    run_dir, results = cheetah_run
+    build_report(run_dir)
+    page = open(os.path.join(run_dir, "pages", f"cheetah_vel-medium-meta_dt-few_shot-task"
+                             f"{results['test_task_ids'][0]}.html")).read()
+    missing = r"es-module-shims@1\.6\.3 is not installed under .*\(npm install es-module-shims"
+    with pytest.raises(ValueError, match=missing):
+        local_page(page, str(tmp_path))
+    for pkg, ver, meta in (("three", "0.150.1", {}), ("lil-gui", "0.18.0",
+                                                       {"module": "dist/lil-gui.esm.js"}),
+                           ("pako", "2.1.0", {}), ("es-module-shims", "1.6.3", {})):
+        os.makedirs(tmp_path / "node_modules" / pkg)
+        json.dump({"version": ver, "main": "index.js", **meta},
+                  open(tmp_path / "node_modules" / pkg / "package.json", "w"))
+    local = local_page(page, str(tmp_path))
+    assert "https://" not in local and "http://" not in local
+    assert '"lilgui": "/node_modules/lil-gui/dist/lil-gui.esm.js"' in local
+    assert '"viewer": "/viewer/viewer.js"' in local
+    assert '"three": "/node_modules/three/build/three.module.js"' in local
