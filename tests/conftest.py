@@ -3,7 +3,7 @@ CLI runs the tests start in new processes (they inherit JAX_COMPILATION_CACHE_DI
 
 Many test files build the same small programs (the Point-Robot smoke SAC, world model and
 transformer, the MJX envs' steps) in separate processes; each compiles once per session
-instead of once per file. Set here, before any test module imports jax, since JAX reads the
+instead of once per file, the small programs too. Set here, before any test module imports jax, since JAX reads the
 variable when it is imported. A folder you set yourself is kept; the session's own folder is
 removed when the session ends."""
 import os
@@ -21,6 +21,10 @@ def _session_cache_dir() -> str:
 
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_OWN_CACHE_VAR] = _session_cache_dir()
+# Every program is kept, not only those that took JAX's default 1 s to compile: the many small
+# ones each run rebuilds (optimizer steps, data moves, metrics) add up over the suite's
+# processes.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 
 def pytest_sessionfinish(session):

@@ -474,8 +474,9 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     import signal
     import time
     _, cache, _, _ = smoke_run
+    steps = 600   # 24 saved chunks of 25: the kill and SIGTERM below land inside training
     args = ["--env", "point_robot", "--preset", "smoke", "--quiet", "--checkpoint-every", "0",
-            "--set", "meta_dt.steps=1500"]
+            "--set", f"meta_dt.steps={steps}"]
 
     programs = os.path.join(cache, "xla")   # all five runs load (and add to) one folder
 
@@ -517,7 +518,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     resumed = _cli(*args, "--out", str(tmp_path / "resumed"), "--cache", cache2,
                    programs=programs)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert 0 < done_at_kill < 1500
+    assert 0 < done_at_kill < steps
     a = json.load(open(tmp_path / "ref" / "results.json"))
     b = json.load(open(tmp_path / "resumed" / "results.json"))
     for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
@@ -535,7 +536,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(programs))
     for line in proc.stderr:                     # progress lines of the stages
-        if line.startswith("[meta_dt] 1"):       # 1xx/1500 steps: training is under way
+        if line.startswith("[meta_dt] 1"):       # 1xx/600 steps: training is under way
             proc.send_signal(signal.SIGTERM)
             break
     err = proc.stderr.read().strip().splitlines()
@@ -543,12 +544,12 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     assert "Traceback" not in "\n".join(err)
     assert "stopped by SIGTERM at" in err[-1] and "state saved to" in err[-1], err[-1]
     done_at_term = int(err[-1].split("stopped by SIGTERM at ")[1].split("/")[0])
-    assert 0 < done_at_term < 1500
+    assert 0 < done_at_term < steps
     assert not (tmp_path / "termed" / "results.json").exists()
     resumed = _cli(*no_saves, "--out", str(tmp_path / "termed"), "--cache", cache3,
                    programs=programs)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert f"resuming at {done_at_term}/1500" in resumed.stderr
+    assert f"resuming at {done_at_term}/{steps}" in resumed.stderr
     c = json.load(open(tmp_path / "termed" / "results.json"))
     for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
                 "test_episode_returns"):

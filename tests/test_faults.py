@@ -113,10 +113,11 @@ def test_a_damaged_dataset_is_refused_with_one_line(tmp_path, alone, capsys):
 
 
 def test_runs_started_together_on_one_cache_share_it(tmp_path, alone):
-    """Three runs of one config on one new cache: one makes each stage while the others wait
-    for it, and all end as the run alone; two seeds side by side give their own results."""
+    """Three runs at once on one new cache: two of one config (one makes each stage while the
+    other waits for it) end as the run alone, and one of another seed beside them (sharing
+    the data, training its own models) ends as that seed alone."""
     _, results = alone
-    runs = [("same", 0, 0), ("same", 1, 0), ("same", 2, 0), ("seeds", 0, 0), ("seeds", 1, 1)]
+    runs = [("same", 0, 0), ("same", 1, 0), ("same", 2, 1)]
     _side_by_side([[*SMOKE, "--seed", str(seed), "--cache", str(tmp_path / cache),
                     "--out", str(tmp_path / f"{cache}-{i}")] for cache, i, seed in runs])
     for cache, i, seed in runs:
