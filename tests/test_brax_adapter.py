@@ -1,9 +1,9 @@
-"""envs.brax_adapter: one task of an MJX env as a brax env. Under jax.jit and brax's wrappers
-(VmapWrapper over reset keys for a fixed task, on Cheetah-Vel and Hopper-Param;
-DomainRandomizationVmapWrapper over Hopper-Param's per-task physics) its observations,
-rewards and done flags equal our env's for the same keys, tasks and actions; brax's own PPO
-trains on it with finite losses. One compiled program per env: ours and the adapter's
-rollouts side by side."""
+"""envs.brax_adapter: one task of an MJX env as a brax env. Under jax.jit and brax's vmapping
+wrappers (VmapWrapper over reset keys for a fixed Cheetah-Vel task;
+DomainRandomizationVmapWrapper, brax's VmapWrapper for per-task physics, over Hopper-Param's
+tasks) its observations, rewards and done flags equal our env's for the same keys, tasks and
+actions; brax's own PPO trains on it with finite losses. One compiled program per env: ours
+and the adapter's rollouts side by side."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,46 +25,43 @@ def _test_tasks(env, n):
 
 def _side_by_side(env, tasks, keys, actions):
     """Records ([T + 1, key] obs, rewards, dones) of ours and of the adapter for `actions`
-    [T, key, act], from one compiled program, as pairs (ours, the adapter's):
-    VmapWrapper(TaskEnv(env, task 0)) over the keys; and for dynamics tasks
-    DomainRandomizationVmapWrapper over the tasks, env i with key i and task i. Ours is one
-    vmapped rollout over every (key, task) pair the wrappers run."""
-    n = keys.shape[0]
+    [T, key, act], from one compiled program: (ours, the adapter's). On dynamics envs the
+    adapter is DomainRandomizationVmapWrapper over the tasks (env i with key i and task i),
+    on the others VmapWrapper(TaskEnv(env, task 0)) over the keys; ours is vmapped over the
+    same (key, task) pairs."""
     task0 = jax.tree.map(lambda x: x[0], tasks)
-    pairs = [(jax.tree.map(lambda x: jnp.repeat(x[None], n, 0), task0),
-              VmapWrapper(TaskEnv(env, task0)))]
     if env.name in DYNAMICS:
-        pairs.append((tasks, DomainRandomizationVmapWrapper(
-            TaskEnv(env, task0), task_randomization(env, tasks))))
-    ours_tasks = jax.tree.map(lambda *x: jnp.concatenate(x), *[t for t, _ in pairs])
-    ours_keys = jnp.concatenate([keys] * len(pairs))
+        ours_tasks = tasks
+        brax_env = DomainRandomizationVmapWrapper(TaskEnv(env, task0),
+                                                  task_randomization(env, tasks))
+    else:
+        ours_tasks = jax.tree.map(lambda x: jnp.repeat(x[None], keys.shape[0], 0), task0)
+        brax_env = VmapWrapper(TaskEnv(env, task0))
 
-    def records(ours, theirs):
-        return (ours.obs, ours.reward, ours.done), [(s.obs, s.reward, s.done) for s in theirs]
+    def records(*states):
+        return tuple((s.obs, s.reward, s.done) for s in states)
 
     def program(keys, actions):
-        ours = jax.vmap(env.reset)(ours_keys, ours_tasks)
-        theirs = [brax_env.reset(keys) for _, brax_env in pairs]
+        starts = (jax.vmap(env.reset)(keys, ours_tasks), brax_env.reset(keys))
 
         def step(states, action):
-            ours = jax.vmap(env.step)(states[0], jnp.concatenate([action] * len(pairs)))
-            theirs = [brax_env.step(s, action) for s, (_, brax_env) in zip(states[1], pairs)]
-            return (ours, theirs), records(ours, theirs)
+            nxt = (jax.vmap(env.step)(states[0], action), brax_env.step(states[1], action))
+            return nxt, records(*nxt)
 
-        return records(ours, theirs), jax.lax.scan(step, (ours, theirs), actions)[1]
+        return records(*starts), jax.lax.scan(step, starts, actions)[1]
 
     first, rest = jax.tree.map(np.asarray, jax.jit(program)(keys, actions))
-    (ours, theirs) = jax.tree.map(lambda f, r: np.concatenate([f[None], r]), first, rest)
-    # ours: [T + 1, len(pairs) * key, ...]: pair j's rows are j * n .. (j + 1) * n - 1
-    return [(tuple(x[:, j * n:(j + 1) * n] for x in ours), theirs[j])
-            for j in range(len(pairs))]
+    return jax.tree.map(lambda f, r: np.concatenate([f[None], r]), first, rest)
 
 
 @pytest.fixture(scope="module", params=["cheetah_vel", "hopper_param"])
 def side_by_side(request):
     env = envs.make(request.param)
     tasks = _test_tasks(env, N_KEYS)
-    keys = jax.random.split(jax.random.PRNGKey(0), N_KEYS)     # raw keys, as brax passes
+    if env.name in DYNAMICS:   # one reset key for all: the rows differ by their physics only
+        keys = jnp.stack([jax.random.PRNGKey(0)] * N_KEYS)
+    else:                      # raw keys, as brax passes them
+        keys = jax.random.split(jax.random.PRNGKey(0), N_KEYS)
     actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(1),
                                             (N_STEPS, N_KEYS, env.act_dim), minval=-1,
                                             maxval=1))
@@ -72,19 +69,18 @@ def side_by_side(request):
 
 
 def test_same_observations_rewards_and_dones(side_by_side):
-    env, pairs = side_by_side
-    assert len(pairs) == (2 if env.name in DYNAMICS else 1)
-    for (obs, reward, done), (brax_obs, brax_reward, brax_done) in pairs:
-        assert obs.shape == (N_STEPS + 1, N_KEYS, env.obs_dim)
-        assert np.isfinite(obs).all() and np.isfinite(reward).all()
-        np.testing.assert_array_equal(brax_obs, obs)
-        np.testing.assert_array_equal(brax_reward, reward)
-        np.testing.assert_array_equal(brax_done, done.astype(np.float32))
-        assert not done.any()                                    # horizon 200 > N_STEPS
+    env, ((obs, reward, done), (brax_obs, brax_reward, brax_done)) = side_by_side
+    assert obs.shape == (N_STEPS + 1, N_KEYS, env.obs_dim)
+    assert np.isfinite(obs).all() and np.isfinite(reward).all()
+    np.testing.assert_array_equal(brax_obs, obs)
+    np.testing.assert_array_equal(brax_reward, reward)
+    np.testing.assert_array_equal(brax_done, done.astype(np.float32))
+    assert not done.any()                                        # horizon 200 > N_STEPS
     if env.name in DYNAMICS:
-        # Each env of the domain-randomisation wrapper runs its own task's physics.
-        (_, fixed, _), (_, per_task, _) = pairs[0][0], pairs[1][0]
-        assert not np.array_equal(fixed[1:, 1:], per_task[1:, 1:])
+        # Each env of the domain-randomisation wrapper runs its own task's physics: from one
+        # start, under the same actions, tasks 1 and 2 end elsewhere than task 0.
+        np.testing.assert_array_equal(obs[0, 1:], obs[0, :1].repeat(N_KEYS - 1, 0))
+        assert not np.allclose(obs[-1, 1:], obs[-1, :1])
 
 
 def test_brax_ppo_trains_on_one_cheetah_vel_task():

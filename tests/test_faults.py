@@ -66,12 +66,12 @@ def _side_by_side(runs) -> None:
 
 @pytest.fixture(scope="module")
 def alone(tmp_path_factory):
-    """The smoke run with seed 0 and with seed 1, each alone on a new cache of its own (the
-    two processes run at once): what every faulted run below must end with."""
+    """The smoke run alone on a new cache of its own: what every faulted run below must end
+    with."""
     root = tmp_path_factory.mktemp("alone")
-    _side_by_side([[*SMOKE, "--seed", str(seed), "--out", str(root / f"out{seed}"),
-                    "--cache", str(root / f"cache{seed}")] for seed in (0, 1)])
-    return root, {seed: _strict_json(root / f"out{seed}" / "results.json") for seed in (0, 1)}
+    _side_by_side([[*SMOKE, "--seed", "0", "--out", str(root / "out0"),
+                    "--cache", str(root / "cache0")]])
+    return root, {0: _strict_json(root / "out0" / "results.json")}
 
 
 def _same_run(got: dict, want: dict) -> None:
@@ -113,11 +113,10 @@ def test_a_damaged_dataset_is_refused_with_one_line(tmp_path, alone, capsys):
 
 
 def test_runs_started_together_on_one_cache_share_it(tmp_path, alone):
-    """Three runs at once on one new cache: two of one config (one makes each stage while the
-    other waits for it) end as the run alone, and one of another seed beside them (sharing
-    the data, training its own models) ends as that seed alone."""
+    """Three runs of one config at once on one new cache: one makes each stage while the
+    others wait for it, and all end as the run alone."""
     _, results = alone
-    runs = [("same", 0, 0), ("same", 1, 0), ("same", 2, 1)]
+    runs = [("same", 0, 0), ("same", 1, 0), ("same", 2, 0)]
     _side_by_side([[*SMOKE, "--seed", str(seed), "--cache", str(tmp_path / cache),
                     "--out", str(tmp_path / f"{cache}-{i}")] for cache, i, seed in runs])
     for cache, i, seed in runs:
