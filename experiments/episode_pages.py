@@ -50,23 +50,13 @@ def episode_page(mj_model, qpos: np.ndarray) -> str:
 def write_pages(runs: List[dict], root: str) -> Tuple[List[str], List[str]]:
     """Pages of every MJX run's test tasks under ROOT/pages (paths relative to root), and one
     line per run skipped, saying why."""
-    import envs
-    from experiments.task_pictures import run_name
+    from experiments.task_pictures import shown_mujoco_frames
     from metadt_jax.core.io import write_text
-    from metadt_jax.pipeline import EPISODES_FILE
-    written, skipped = [], []
-    for run in runs:
-        env = envs.make(run["env"])
-        episodes = os.path.join(run["_dir"], EPISODES_FILE)
-        if not hasattr(env, "mj_model"):
-            continue   # Point-Robot and Meta-World: their traces are the pictures
-        if not os.path.exists(episodes):
-            skipped.append(f"{run_name(run, root)}: no {EPISODES_FILE}, no episode pages")
-            continue
-        with np.load(episodes) as f:
-            frames = f["frames"]                                   # [S, task, T + 1, nq]
-        for i, task_id in enumerate(run["test_task_ids"]):
-            path = os.path.join(root, PAGES_DIR, f"{run_name(run, root)}-task{task_id}.html")
-            write_text(path, episode_page(env.mj_model, frames[0, i]))
+    shown, skipped = shown_mujoco_frames(runs, root, "episode pages")
+    written = []
+    for run, env, stem, frames in shown:                      # frames [task, T + 1, nq]
+        for task_id, qpos in zip(run["test_task_ids"], frames):
+            path = os.path.join(root, PAGES_DIR, f"{stem}-task{task_id}.html")
+            write_text(path, episode_page(env.mj_model, qpos))
             written.append(os.path.relpath(path, root))
     return written, skipped

@@ -20,7 +20,7 @@ import subprocess
 import sys
 import tempfile
 import threading
-from typing import Dict
+from typing import Dict, Tuple
 
 # CDN addresses in brax's page template -> (npm package, version, file in the package); the
 # viewer's own script comes from brax's package.
@@ -35,7 +35,8 @@ def local_page(page: str, assets: str) -> str:
     """`page` with every CDN address rewritten to the local server's paths (/node_modules/...,
     /viewer/...); ValueError if a package is missing from ASSETS/node_modules, has another
     version than the page asks for, or an address is of no known CDN."""
-    def package_dir(pkg: str, ver: str) -> str:
+    def package(pkg: str, ver: str) -> Tuple[str, dict]:
+        """The package's server path and its package.json."""
         meta = os.path.join(assets, "node_modules", pkg, "package.json")
         if not os.path.exists(meta):
             raise ValueError(f"{pkg}@{ver} is not installed under {assets}/node_modules "
@@ -43,14 +44,13 @@ def local_page(page: str, assets: str) -> str:
         have = json.load(open(meta))
         if have["version"] != ver:
             raise ValueError(f"the page asks for {pkg}@{ver}; {assets} has {have['version']}")
-        return f"/node_modules/{pkg}"
+        return f"/node_modules/{pkg}", have
 
     def esm_entry(match) -> str:
-        root = package_dir(match["pkg"], match["ver"])
-        have = json.load(open(os.path.join(assets, root.lstrip("/"), "package.json")))
+        root, have = package(match["pkg"], match["ver"])
         return f"{root}/{have.get('module') or have['main']}"
 
-    page = UNPKG.sub(lambda m: f"{package_dir(m['pkg'], m['ver'])}/{m['file']}", page)
+    page = UNPKG.sub(lambda m: f"{package(m['pkg'], m['ver'])[0]}/{m['file']}", page)
     page = JSDELIVR_NPM.sub(esm_entry, page)
     page = BRAX_VIEWER.sub("/viewer/", page)
     left = re.findall(r"https?://[^\"'\s]+", page)

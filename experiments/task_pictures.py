@@ -6,7 +6,7 @@ data and one Expert episode. Each PNG has the data it draws beside it as JSON.""
 from __future__ import annotations
 
 import os
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -23,6 +23,27 @@ def run_name(run: dict, root: str) -> str:
     rel = os.path.relpath(run["_dir"], root)
     return (f"{run['env']}-{run['dataset']}-{run['algo']}-{run['mode']}" if rel == "."
             else rel.replace(os.sep, "-"))
+
+
+def shown_mujoco_frames(runs: List[dict], root: str,
+                        what: str) -> Tuple[List[tuple], List[str]]:
+    """For each run on a MuJoCo-rendered env: (run, env, file-name stem, seed 0's shown test
+    episodes' qpos [test task, T + 1, nq] from the run's episodes.npz); and one line per run
+    with no episodes.npz, saying it gets no `what`. Runs on other envs are left out."""
+    import envs
+    from metadt_jax.pipeline import EPISODES_FILE
+    found, skipped = [], []
+    for run in runs:
+        env = envs.make(run["env"])
+        if not hasattr(env, "mj_model"):
+            continue   # Point-Robot and Meta-World: their traces are the pictures
+        path = os.path.join(run["_dir"], EPISODES_FILE)
+        if not os.path.exists(path):
+            skipped.append(f"{run_name(run, root)}: no {EPISODES_FILE}, no {what}")
+            continue
+        with np.load(path) as f:
+            found.append((run, env, run_name(run, root), f["frames"][0]))
+    return found, skipped
 
 
 def per_seed_task_scores(run: dict) -> Optional[List[List[float]]]:

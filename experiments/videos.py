@@ -59,27 +59,15 @@ def episode_gif(env, qpos: np.ndarray, path: str) -> None:
 def write_videos(runs: List[dict], root: str) -> Tuple[List[str], List[str]]:
     """GIFs of every run's test tasks under ROOT/videos (paths relative to root), and one
     line per run or reason skipped."""
-    import envs
-    from experiments.task_pictures import run_name
-    from metadt_jax.pipeline import EPISODES_FILE
-    written, skipped = [], []
+    from experiments.task_pictures import shown_mujoco_frames
     why = gl_backend_error()
     if why is not None:
-        return written, [f"videos skipped: {why}"]
-    for run in runs:
-        episodes = os.path.join(run["_dir"], EPISODES_FILE)
-        env = envs.make(run["env"])
-        if not hasattr(env, "mj_model"):
-            skipped.append(f"{run_name(run, root)}: {run['env']} is not rendered by MuJoCo here")
-            continue
-        if not os.path.exists(episodes):
-            skipped.append(f"{run_name(run, root)}: no {EPISODES_FILE} (run before videos)")
-            continue
-        with np.load(episodes) as f:
-            frames = f["frames"]                                   # [S, task, T + 1, nq]
-        os.makedirs(os.path.join(root, "videos"), exist_ok=True)
-        for i, task_id in enumerate(run["test_task_ids"]):
-            path = os.path.join(root, "videos", f"{run_name(run, root)}-task{task_id}.gif")
-            episode_gif(env, frames[0, i], path)
+        return [], [f"videos skipped: {why}"]
+    shown, skipped = shown_mujoco_frames(runs, root, "videos")
+    written = []
+    for run, env, stem, frames in shown:                      # frames [task, T + 1, nq]
+        for task_id, qpos in zip(run["test_task_ids"], frames):
+            path = os.path.join(root, "videos", f"{stem}-task{task_id}.gif")
+            episode_gif(env, qpos, path)
             written.append(os.path.relpath(path, root))
     return written, skipped
