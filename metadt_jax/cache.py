@@ -14,10 +14,11 @@ A stage's output is reused only under an equal hash of what it depends on; an al
 names its own model stages' hashes (`model_stage_dir`)."""
 from __future__ import annotations
 
+import dataclasses
 import os
 
 from envs.base import Env
-from metadt_jax.configs import DatasetConfig, RunConfig, SACConfig, stage_hash
+from metadt_jax.configs import DatasetConfig, MetaDTConfig, RunConfig, SACConfig, stage_hash
 
 
 def data_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
@@ -83,8 +84,11 @@ def world_model_hash(data_hash: str, cfg: RunConfig, seeds: list) -> str:
 
 def transformer_hash(wm_hash: str, cfg: RunConfig) -> str:
     """The transformer's (Alg. 2): its world model's hash, its config, the algorithm and the
-    evaluation cadence (its curve is saved with it)."""
-    return stage_hash(wm_hash, cfg.meta_dt, cfg.algo, cfg.eval.eval_every)
+    evaluation cadence (its curve is saved with it). Not `zero_shot_model`: what it decides
+    (`configs.zero_shot_transformer`) is already in the config, so a few-shot run and a
+    prompted zero-shot run share one model whatever that field says."""
+    trained = dataclasses.replace(cfg.meta_dt, zero_shot_model=MetaDTConfig.zero_shot_model)
+    return stage_hash(wm_hash, trained, cfg.algo, cfg.eval.eval_every)
 
 
 def baseline_hash(data_hash: str, cfg: RunConfig, seeds: list) -> str:

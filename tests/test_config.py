@@ -116,6 +116,33 @@ def test_an_int_is_a_float_and_a_zero_layer_decoder_is_linear():
     assert c.meta_dt.lr == 1 and c.world_model.decoder_layers == 0
 
 
+def test_a_prompt_free_zero_shot_model_is_trained_only_where_prompts_are_the_agents_own():
+    """meta_dt.zero_shot_model="prompt_free": a zero-shot Meta-DT run trains and evaluates a
+    transformer without prompts (the original's --zero_shot model); few-shot runs, prompt-free
+    algorithms and Prompt-DT's demonstrations are what they were."""
+    from metadt_jax.cache import transformer_hash
+    free = {"meta_dt": {"zero_shot_model": "prompt_free"}}
+
+    def cfg(algo="meta_dt", mode="zero_shot", overrides=None):
+        return resolve("point_robot", "smoke", algo=algo, mode=mode, overrides=overrides)
+
+    assert not cfg(overrides=free).meta_dt.use_prompt
+    assert cfg(mode="few_shot", overrides=free).meta_dt.use_prompt
+    assert cfg().meta_dt.use_prompt                                  # the default: prompted
+    assert not cfg("wo_com", overrides=free).meta_dt.use_prompt
+    assert cfg("prompt_dt", overrides=free).meta_dt.use_prompt       # its own last k steps
+    assert cfg("dt", overrides=free).meta_dt == dataclasses.replace(cfg("dt").meta_dt,
+                                                                    zero_shot_model="prompt_free")
+    # The few-shot model is shared by a prompted zero-shot run whatever the field says; the
+    # prompt-free one is another model.
+    few = transformer_hash("wm", cfg(mode="few_shot"))
+    assert transformer_hash("wm", cfg(mode="few_shot", overrides=free)) == few
+    assert transformer_hash("wm", cfg()) == few
+    assert transformer_hash("wm", cfg(overrides=free)) != few
+    with pytest.raises(ConfigError, match="zero_shot_model must be one of prompted, prompt_free"):
+        cfg(overrides={"meta_dt": {"zero_shot_model": "none"}})
+
+
 def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)

@@ -115,6 +115,16 @@ def check_algo(algo: str) -> Algorithm:
     return ALGORITHMS.get(algo)
 
 
+def zero_shot_transformer(m: MetaDTConfig, mode: str) -> MetaDTConfig:
+    """The transformer a run of `mode` trains: a zero-shot run with
+    `zero_shot_model="prompt_free"` trains its own without prompts when the algorithm prompts
+    from the agent's own episodes (Meta-DT, w/o_com); otherwise `m` itself."""
+    if (mode == "zero_shot" and m.zero_shot_model == "prompt_free" and m.use_prompt
+            and m.prompt_source == "own_rollouts"):
+        return dataclasses.replace(m, use_prompt=False)
+    return m
+
+
 def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: str = "zero_shot",
             dataset: str = "medium", seed: int = 0, num_seeds: int = 1,
             overrides: Dict[str, Dict[str, Any]] | None = None) -> RunConfig:
@@ -143,7 +153,7 @@ def resolve(env: str, preset: str = "default", *, algo: str = "meta_dt", mode: s
     if stage_overrides:
         raise ConfigError(f"unknown config stage(s) {sorted(stage_overrides)}; valid: "
                           f"{', '.join(known_stages)}")
-    stages["meta_dt"] = algorithm.transform(stages["meta_dt"])
+    stages["meta_dt"] = zero_shot_transformer(algorithm.transform(stages["meta_dt"]), mode)
     cfg = RunConfig(env=env, preset=preset, algo=algo, mode=mode, dataset=dataset, seed=seed,
                     num_seeds=num_seeds, **{name: stages[name] for name in SHARED_STAGES},
                     own_stages=tuple((name, stages[name]) for name, _ in algorithm.stages))
@@ -237,6 +247,7 @@ def validate(cfg: RunConfig) -> None:
     check(0 < s.tau <= 1, "sac.tau", "in (0, 1]", s.tau)
     check(m.weight_decay >= 0, "meta_dt.weight_decay", ">= 0", m.weight_decay)
     check_choice("world_model.decoders", w.decoders, CHOICES["decoders"])
+    check_choice("meta_dt.zero_shot_model", m.zero_shot_model, CHOICES["zero_shot_model"])
     check_choice("meta_dt.z_layout", m.z_layout, CHOICES["z_layout"])
     check_choice("meta_dt.prompt_selection", m.prompt_selection, CHOICES["prompt_selection"])
     check_choice("meta_dt.prompt_source", m.prompt_source, CHOICES["prompt_source"])

@@ -108,6 +108,14 @@ class MetaDTConfig:
     histogram_bins: int = 30       # bins of Generalized DT's future-reward histogram
     prompt_dropout: float = 0.2    # fraction of training samples without prompt (for zero-shot)
     no_prompt_steps: int = 0       # original: the first 20k steps train without a prompt
+    # Which transformer a zero-shot run evaluates: "prompted", the few-shot model with its
+    # prompt off (prompt_dropout trains it for that), or "prompt_free", one trained with no
+    # prompt at all, as the original's zero-shot model (train_meta_dt.py `--zero_shot`:
+    # prompt None at every step, :283); the paper's zero-shot Meta-DT figures equal its
+    # w/o_prompt ablation's (Table 3 against Table 5: 542.4 / 542.44 Cheetah-Dir, 368.9 / 368.94
+    # Ant-Dir). Only prompts from the agent's own episodes are affected (not Prompt-DT's).
+    zero_shot_model: str = dataclasses.field(default="prompted",
+                                             metadata={HASH_OMITS_DEFAULT: True})
     compute_dtype: str = "float32"  # "bfloat16": mixed-precision blocks (float32 params)
     log_every: int = 1000          # steps per logged loss (and per resumable chunk)
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +149,7 @@ CHOICES = {
     "return_token": ("rtg", "histogram"),
     "compute_dtype": ("float32", "bfloat16"),
     "target_return": ("train_task_best_mean", "train_task_best_max"),
+    "zero_shot_model": ("prompted", "prompt_free"),
 }
 
 
