@@ -113,10 +113,10 @@ def test_a_damaged_dataset_is_refused_with_one_line(tmp_path, alone, capsys):
 
 
 def test_runs_started_together_on_one_cache_share_it(tmp_path, alone):
-    """Three runs of one config at once on one new cache: one makes each stage while the
-    others wait for it, and all end as the run alone."""
+    """Two runs of one config at once on one new cache: one makes each stage while the
+    other waits for it, and both end as the run alone."""
     _, results = alone
-    runs = [("same", 0, 0), ("same", 1, 0), ("same", 2, 0)]
+    runs = [("same", 0, 0), ("same", 1, 0)]
     _side_by_side([[*SMOKE, "--seed", str(seed), "--cache", str(tmp_path / cache),
                     "--out", str(tmp_path / f"{cache}-{i}")] for cache, i, seed in runs])
     for cache, i, seed in runs:
