@@ -3,9 +3,9 @@ CLI runs the tests start in new processes (they inherit JAX_COMPILATION_CACHE_DI
 
 Many test files build the same small programs (the Point-Robot smoke SAC, world model and
 transformer, the MJX envs' steps) in separate processes; each compiles once per session
-instead of once per file, the small programs too. Set here, before any test module imports jax, since JAX reads the
-variable when it is imported. A folder you set yourself is kept; the session's own folder is
-removed when the session ends."""
+instead of once per file, the small programs too. Set here, before any test module imports
+jax, since JAX reads the variable when it is imported. A folder you set yourself is kept;
+the session's own folder is removed when the session ends."""
 import os
 import shutil
 import tempfile
