@@ -67,8 +67,8 @@ def test_every_variant_builds_and_trains(algo):
 def test_wo_com_picks_windows_other_than_the_argmax():
     sums = jnp.array([0.1, 0.2, 5.0, 0.3, 0.1])
     keys = jax.random.split(jax.random.key(0), 20)
-    argmax = {int(select_prompt_start(sums, k, "argmax")) for k in keys}
-    random = {int(select_prompt_start(sums, k, "random")) for k in keys}
+    argmax = {int(select_prompt_start(sums, k, "argmax", 0)) for k in keys}
+    random = {int(select_prompt_start(sums, k, "random", 0)) for k in keys}
     assert argmax == {2} and len(random) > 1 and random - {2}
     assert _tiny("wo_com").prompt_selection == "random"
     assert _tiny("meta_dt").prompt_selection == "argmax"

@@ -143,6 +143,24 @@ def test_a_prompt_free_zero_shot_model_is_trained_only_where_prompts_are_the_age
         cfg(overrides={"meta_dt": {"zero_shot_model": "none"}})
 
 
+def test_prompt_min_start_is_part_of_the_model_and_bounded_by_the_episode():
+    """meta_dt.prompt_min_start: a new transformer when set (the committed stage hashes, at
+    its default 0, are unchanged: tests/stage_hashes.json), one ConfigError naming the range
+    beyond the last window (Point-Robot: 20 steps, k = 2 in the smoke preset)."""
+    from metadt_jax.cache import transformer_hash
+
+    def cfg(value):
+        return resolve("point_robot", "smoke", overrides={"meta_dt": {"prompt_min_start": value}})
+
+    assert transformer_hash("wm", cfg(4)) != transformer_hash("wm", cfg(0))
+    assert transformer_hash("wm", cfg(0)) == transformer_hash("wm", resolve("point_robot", "smoke"))
+    assert cfg(18).meta_dt.prompt_min_start == 18
+    for bad in (-1, 19):
+        with pytest.raises(ConfigError, match=r"prompt_min_start must be an integer in "
+                                              r"\[0, episode length - k\] \(= \[0, 18\]\)"):
+            cfg(bad)
+
+
 def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)

@@ -229,6 +229,9 @@ def validate(cfg: RunConfig) -> None:
     check(m.seq_len >= 1, "meta_dt.seq_len (K)", "an integer >= 1", m.seq_len)
     check(1 <= m.prompt_len <= m.seq_len, "meta_dt.prompt_len (k)",
           "an integer in [1, K]", m.prompt_len)
+    check(0 <= m.prompt_min_start <= horizon - m.prompt_len, "meta_dt.prompt_min_start",
+          f"an integer in [0, episode length - k] (= [0, {horizon - m.prompt_len}])",
+          m.prompt_min_start)
     check(m.d_model % m.n_heads == 0, "meta_dt.n_heads", "a divisor of d_model", m.n_heads)
     check(0 <= m.dropout < 1, "meta_dt.dropout", "in [0, 1)", m.dropout)
     check(0 <= m.prompt_dropout <= 1, "meta_dt.prompt_dropout", "in [0, 1]", m.prompt_dropout)

@@ -98,6 +98,12 @@ class MetaDTConfig:
     use_prompt: bool = True        # 3-token-per-step prompt prefix
     z_layout: str = "token"        # paper: own z token (3k + 4K tokens); original: "fused"
     prompt_selection: str = "argmax"   # paper: argmax; original: "proportional"; "random" = w/o_com
+    # Earliest step a prompt window may start, in training and at test time alike. 0: any
+    # window (Eq. 4). The original's windows start at the context horizon h (its
+    # meta_dt/dataset.py:148 and train_meta_dt.py:317, `np.arange(context_horizon, ...)`):
+    # before step h, z_t comes from a zero-padded context, and the world model's error there
+    # measures the missing history, which every task's start-up shares.
+    prompt_min_start: int = dataclasses.field(default=0, metadata={HASH_OMITS_DEFAULT: True})
     demo_trajectories: int = 5     # top-return trajectories per training task form D_demo
     # Where test-time prompts come from: the agent's own episodes (Meta-DT, Alg. 4) or the
     # test task's expert demonstrations (Prompt-DT's protocol; few-shot only).

@@ -119,7 +119,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                 # Alg. 4 line 7 / Alg. 3: a stored trajectory, then its window by the rule.
                 d = prompt_trajectory(bank, k_demo)
                 start = select_prompt_start(bank.window_sums[d], k_start,
-                                            dt_cfg.prompt_selection)
+                                            dt_cfg.prompt_selection, dt_cfg.prompt_min_start)
                 prompt = prompt_segment(bank.rtg[d], bank.obs[d], bank.actions[d], start, k)
                 if demo_prompts:
                     # Prompt-DT, aligned zero-shot (no demonstrations): its own last k steps.

@@ -35,15 +35,20 @@ def select_complementary_prompt(window_sums: jax.Array) -> jax.Array:
     return jnp.argmax(window_sums, -1)
 
 
-def select_prompt_start(window_sums: jax.Array, key: jax.Array, selection: str) -> jax.Array:
-    """Start of the prompt window of one trajectory ([T - k + 1] sums) by the configured rule:
-    "argmax" (paper), "proportional" (original code: probability proportional to the error),
-    "random" (uniform: the w/o_com ablation)."""
+def select_prompt_start(window_sums: jax.Array, key: jax.Array, selection: str,
+                        min_start: int) -> jax.Array:
+    """Start of the prompt window of one trajectory ([T - k + 1] sums) by the configured rule,
+    among the windows that start at step `min_start` or later: "argmax" (paper), "proportional"
+    (original code: probability proportional to the error), "random" (uniform: the w/o_com
+    ablation)."""
+    n = window_sums.shape[-1]
+    allowed = jnp.arange(n) >= min_start
     if selection == "argmax":
-        return select_complementary_prompt(window_sums)
+        return select_complementary_prompt(jnp.where(allowed, window_sums, -jnp.inf))
     if selection == "proportional":
-        return jax.random.categorical(key, jnp.log(jnp.maximum(window_sums, 1e-12)))
-    return jax.random.randint(key, (), 0, window_sums.shape[-1])
+        logits = jnp.log(jnp.maximum(window_sums, 1e-12))
+        return jax.random.categorical(key, jnp.where(allowed, logits, -jnp.inf))
+    return jax.random.randint(key, (), min_start, n)
 
 
 def trajectory_errors(wm: WorldModel, wm_params, wm_cfg: WorldModelConfig, obs, actions,

@@ -117,7 +117,8 @@ def make_meta_dt_train(cfg: MetaDTConfig, obs_dim: int, act_dim: int, latent_dim
         main = main_segment(data, task, episode, t, K)
         # Alg. 3: a trajectory of D_demo, then its window by the configured selection rule.
         d = jax.random.randint(k_demo, (), 0, data.demo_ids.shape[1])
-        start = select_prompt_start(data.demo_sums[task, d], k_start, cfg.prompt_selection)
+        start = select_prompt_start(data.demo_sums[task, d], k_start, cfg.prompt_selection,
+                                    cfg.prompt_min_start)
         ep = data.demo_ids[task, d]
         prompt = prompt_segment(data.rtg[task, ep], data.obs[task, ep], data.actions[task, ep],
                                 start, k)
