@@ -2,7 +2,7 @@
 
     python -m experiments.bench [--what envs,data,train,eval] [--envs cheetah_vel,...]
                                 [--batches 1024,8192] [--seeds 5] [--steps 500]
-                                [--pipeline ENV] [--out FILE.jsonl]
+                                [--pipeline ENV] [--profile DIR] [--out FILE.jsonl]
 
 - envs: env steps/s of the project's vmapped rollout beside raw `mjx.step` at the same batch
   (experiments.bench_envs).
@@ -22,6 +22,8 @@
 - --pipeline ENV: the whole pipeline with --preset paper and `--seeds` seeds, both modes as a
   sweep runs them (each run's wall-clock and stage seconds from its results.json, and the
   total).
+--profile DIR: the train programs and one SAC call also run under jax.profiler (traces under
+DIR), and their rows carry the device kernels per step (experiments.kernel_profile).
 Every row carries the device and, on accelerators, the peak device memory so far.
 """
 from __future__ import annotations
@@ -39,6 +41,7 @@ import numpy as np
 
 from experiments.cli_types import (PAPER_MJX_ENVS, appendable_file, choice_list, env_name,
                                    mjx_env_list, positive_int, positive_int_list)
+from experiments.kernel_profile import summary_lines, trace_kernels
 from metadt_jax.pipeline import use_concurrent_gpu_schedule
 from metadt_jax.core.seeds import SEED_PROGRAMS, seed_program_name
 
@@ -79,7 +82,9 @@ def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
                   f32(r.uniform(size=(n_tasks, 5, T - cfg.meta_dt.prompt_len + 1))))
 
 
-def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
+def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None) -> list:
+    """Rows of steps/s; with `profile_dir`, each program also runs `steps` steps more under the
+    profiler and its row gets the kernel summary (`profile`)."""
     import dataclasses
     from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
@@ -99,12 +104,16 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",)) -> list:
                            donate_argnums=0)
             (state, _), compile_s = _timed(step, state, data, steps)
             (state, _), seconds = _timed(step, state, data, steps)
+            profile = None
+            if profile_dir:
+                _, profile = trace_kernels(step, (state, data, steps), steps, os.path.join(
+                    profile_dir, f"{model}-{impl.replace(' ', '-')}-{program}-{n_seeds}"))
             rows.append({"bench": "train", "model": model, "impl": impl,
                          "seed_program": program, "pipeline": program == pipeline_program,
                          "seeds": n_seeds, "batch": batch,
                          "steps_per_s": steps / seconds,
                          "seed_steps_per_s": n_seeds * steps / seconds,
-                         "first_call_s": compile_s})
+                         "first_call_s": compile_s, **({"profile": profile} if profile else {})})
 
     for dtype in dtypes:
         m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
@@ -237,10 +246,12 @@ def bench_eval(n_seeds: int) -> list:
     return rows
 
 
-def bench_data(name: str, preset: str = "paper") -> list:
+def bench_data(name: str, preset: str = "paper", profile_dir=None) -> list:
     """The data stage of env `name` in parts (module docstring). Scoring rolls out the actors
     of one SAC round in place of all of SAC's checkpoints: a rollout's time does not depend on
-    the weights, so the parts cost what they cost after the full SAC without training it."""
+    the weights, so the parts cost what they cost after the full SAC without training it.
+    With `profile_dir`, one more SAC call runs under the profiler (the SAC row's `profile`,
+    per gradient update)."""
     import envs
     from metadt_jax.collect import build_datasets as data_stage
     from metadt_jax.collect.sac import make_sac
@@ -268,6 +279,9 @@ def bench_data(name: str, preset: str = "paper") -> list:
     rows = [{"bench": "data", "env": name, "part": "sac", "ms_per_update": 1e3 * seconds / updates,
              "tasks": n_tasks, "updates_per_call": updates, "compile_and_warmup_s": warm_s,
              "projected_s": warm_s + seconds * (cfg.sac.total_steps - done) / env_steps}]
+    if profile_dir:
+        (sac, actors, _), rows[0]["profile"] = trace_kernels(
+            run, (sac, per_call), updates, os.path.join(profile_dir, f"sac-{name}"))
     del sac   # the replay buffers
     env_s = _timed(*_sac_env_steps(env, tasks, cfg.sac.envs_per_task,
                                    env_steps // cfg.sac.envs_per_task))[1]
@@ -394,6 +408,10 @@ def main(argv=None) -> int:
     p.add_argument("--dtypes", default=("float32", "bfloat16"), type=dtype_list,
                    help="Meta-DT compute dtypes to time (train)")
     p.add_argument("--pipeline", default=None, metavar="ENV", type=env_name)
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace each train program and SAC's update with jax.profiler "
+                        "into DIR and report their device kernels per step (use a few "
+                        "--steps: each traced step is kept)")
     p.add_argument("--out", default=None, type=appendable_file,
                    help="also append the JSON lines to this file")
     args = p.parse_args(argv)
@@ -420,9 +438,9 @@ def main(argv=None) -> int:
                 emit([bench_env(name, batch, 50, 3)])
     if "data" in what:
         for name in args.envs:
-            emit(bench_data(name))
+            emit(bench_data(name, profile_dir=args.profile))
     if "train" in what:
-        emit(bench_train(args.seeds, args.steps, args.dtypes))
+        emit(bench_train(args.seeds, args.steps, args.dtypes, args.profile))
     if "eval" in what:
         emit(bench_eval(args.seeds))
     if args.pipeline:
@@ -430,6 +448,10 @@ def main(argv=None) -> int:
     print("\n| bench | what | figure | device |\n|---|---|---|---|")
     for r in rows:
         print(summary_line(r))
+    for r in rows:
+        if "profile" in r:
+            label = r.get("part") or f"{r['model']} {r['impl']} {r['seed_program']}"
+            print("\n".join(summary_lines(f"{label} ({r['device']})", r["profile"])))
     return 0
 
 
