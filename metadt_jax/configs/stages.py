@@ -100,7 +100,7 @@ class MetaDTConfig:
     prompt_selection: str = "argmax"   # paper: argmax; original: "proportional"; "random" = w/o_com
     # Earliest step a prompt window may start, in training and at test time alike. 0: any
     # window (Eq. 4). The original's windows start at the context horizon h (its
-    # meta_dt/dataset.py:148 and train_meta_dt.py:317, `np.arange(context_horizon, ...)`):
+    # meta_dt/dataset.py:148 and train_meta_dt.py:418, `np.arange(context_horizon, ...)`):
     # before step h, z_t comes from a zero-padded context, and the world model's error there
     # measures the missing history, which every task's start-up shares.
     prompt_min_start: int = dataclasses.field(default=0, metadata={HASH_OMITS_DEFAULT: True})
