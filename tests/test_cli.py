@@ -160,6 +160,25 @@ def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
     assert results["mode"] == "few_shot" and len(results["test_episode_returns"][0][0]) == 2
 
 
+def test_prompt_windows_of_a_trained_run(smoke_run, capsys):
+    """experiments.prompt_windows reads the smoke run's datasets and world models: a line per
+    seed, every demo trajectory of every training task counted (5 each)."""
+    from experiments import prompt_windows
+    _, cache, _, _ = smoke_run
+    argv = ["--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--cache", cache]
+    assert prompt_windows.main(argv + ["--early", "10"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    n_train = envs.make("point_robot").n_train_tasks
+    assert [r["seed"] for r in rows] == [0, 1]
+    assert all(r["demos"] == 5 * n_train and r["h"] == 4 and
+               4 <= r["argmax_from_h_quartiles"][0] and 0 <= r["mass_before_h_median"] <= 1
+               for r in rows)
+    assert prompt_windows.main(argv + ["--early", "4"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: --early must be in (4, 19] (above the context horizon h, at most the number "
+        "of prompt windows); got 4")
+
+
 def test_unlearned_tasks_are_named_under_quiet_and_in_results(tmp_path, smoke_run, capsys):
     """Smoke SAC leaves some tasks no better than random: a run on the cached data says so in
     one warning line even with --quiet, and results.json lists the same ids as the data
