@@ -104,16 +104,14 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None)
                            donate_argnums=0)
             (state, _), compile_s = _timed(step, state, data, steps)
             (state, _), seconds = _timed(step, state, data, steps)
-            profile = None
+            row = {"bench": "train", "model": model, "impl": impl,
+                   "seed_program": program, "pipeline": program == pipeline_program,
+                   "seeds": n_seeds, "batch": batch, "steps_per_s": steps / seconds,
+                   "seed_steps_per_s": n_seeds * steps / seconds, "first_call_s": compile_s}
             if profile_dir:
-                _, profile = trace_kernels(step, (state, data, steps), steps, os.path.join(
+                _, row["profile"] = trace_kernels(step, (state, data, steps), steps, os.path.join(
                     profile_dir, f"{model}-{impl.replace(' ', '-')}-{program}-{n_seeds}"))
-            rows.append({"bench": "train", "model": model, "impl": impl,
-                         "seed_program": program, "pipeline": program == pipeline_program,
-                         "seeds": n_seeds, "batch": batch,
-                         "steps_per_s": steps / seconds,
-                         "seed_steps_per_s": n_seeds * steps / seconds,
-                         "first_call_s": compile_s, **({"profile": profile} if profile else {})})
+            rows.append(row)
 
     for dtype in dtypes:
         m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)

@@ -51,12 +51,13 @@ def kernel_summary(events: list, steps: int) -> dict:
     if not kernels:
         return {"kernels_per_step": 0, "note": "no device kernels in the trace (CPU backend)"}
     starts = [float(e["ts"]) for e in kernels]
-    ends = [float(e["ts"]) + float(e.get("dur", 0)) for e in kernels]
+    durations = [float(e.get("dur", 0)) for e in kernels]
+    ends = [s + d for s, d in zip(starts, durations)]
     by_category, by_kernel = collections.defaultdict(lambda: [0.0, 0]), \
         collections.defaultdict(lambda: [0.0, 0])
-    for e in kernels:
+    for e, duration in zip(kernels, durations):
         for table, key in ((by_category, kernel_category(e["name"])), (by_kernel, e["name"])):
-            table[key][0] += float(e.get("dur", 0))
+            table[key][0] += duration
             table[key][1] += 1
 
     def ranked(table):
@@ -66,8 +67,7 @@ def kernel_summary(events: list, steps: int) -> dict:
     return {"steps": steps, "span_us_per_step": (max(ends) - min(starts)) / steps,
             "busy_us_per_step": _union_length(zip(starts, ends)) / steps,
             "kernels_per_step": len(kernels) / steps,
-            "mean_kernel_us": sum(ends[i] - starts[i] for i in range(len(kernels)))
-            / len(kernels),
+            "mean_kernel_us": sum(durations) / len(kernels),
             "by_category": ranked(by_category), "top_kernels": ranked(by_kernel)}
 
 

@@ -44,13 +44,12 @@ def window_placement(sums: np.ndarray, h: int, early: int) -> dict:
 
 def demo_window_sums(cfg, trained, cache: str) -> np.ndarray:
     """[seed, task, demo, W] window error sums of the training tasks' demo trajectories."""
-    import envs
     from metadt_jax.algos.meta_dt.prompt import prompt_window_sums
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
     from metadt_jax.cache import dataset_path
     from metadt_jax.data.dataset import load_dataset
     from metadt_jax.data.sampling import top_return_episodes
-    env = envs.make(cfg.env)
+    env = trained.env
     dataset = load_dataset(dataset_path(cache, cfg, cfg.dataset, env), env=env,
                            dataset_type=cfg.dataset)
     data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(trained.train_ids).items()}
