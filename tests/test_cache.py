@@ -14,7 +14,9 @@ from metadt_jax.configs import ALGORITHMS, DATASETS, resolve
 
 # Written on 2026-12-22 by the code before the layers of metadt_jax/algos existed: per
 # "env/preset", the data and SAC hashes, and per "dataset/seeds<n>" the world model's, each
-# Meta-DT-family algorithm's transformer, CORRO's three stages and CSRO's.
+# Meta-DT-family algorithm's transformer, CORRO's three stages and CSRO's. Changed on purpose
+# since: the prompted models of cheetah_vel/paper (meta_dt, wo_com, wo_context), when that
+# preset took the original's prompt windows (configs/presets.py, ORIGINAL_PROMPT_RULE).
 PINNED = json.load(open(os.path.join(os.path.dirname(__file__), "stage_hashes.json")))
 
 

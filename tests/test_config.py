@@ -161,6 +161,34 @@ def test_prompt_min_start_is_part_of_the_model_and_bounded_by_the_episode():
             cfg(bad)
 
 
+def test_cheetah_vel_paper_preset_takes_the_originals_prompt_windows():
+    """Cheetah-Vel's paper preset draws prompt windows in proportion to the world model's error
+    from step h = 4 on (measured better few-shot); the other envs' paper presets and every
+    default keep Eq. 4; Prompt-DT keeps uniform windows from any step, and the models with no
+    prompt carry the defaults (their hashes do not move with a prompt rule)."""
+    from metadt_jax.configs.presets import ORIGINAL_PROMPT_RULE
+
+    rule = lambda c: (c.meta_dt.prompt_selection, c.meta_dt.prompt_min_start)
+    assert ORIGINAL_PROMPT_RULE == {"prompt_selection": "proportional", "prompt_min_start": 4}
+    for dataset in ("medium", "expert", "mixed"):
+        c = resolve("cheetah_vel", "paper", dataset=dataset)
+        assert rule(c) == ("proportional", c.world_model.context_horizon) == ("proportional", 4)
+    assert rule(resolve("cheetah_vel", "paper", algo="wo_context")) == ("proportional", 4)
+    assert rule(resolve("cheetah_vel", "paper", algo="wo_com")) == ("random", 4)
+    assert rule(resolve("cheetah_vel", "paper", algo="prompt_dt")) == ("random", 0)
+    for algo in ("dt", "generalized_dt", "wo_prompt"):
+        c = resolve("cheetah_vel", "paper", algo=algo)
+        assert not c.meta_dt.use_prompt and rule(c) == ("argmax", 0), algo
+    for env in ("point_robot", "cheetah_dir", "ant_dir", "hopper_param", "walker_param",
+                "reach"):
+        assert rule(resolve(env, "paper")) == ("argmax", 0), env
+    assert rule(resolve("cheetah_vel", "default")) == ("argmax", 0)
+    # Eq. 4 on Cheetah-Vel stays one --set away.
+    c = resolve("cheetah_vel", "paper", overrides={"meta_dt": {"prompt_selection": "argmax",
+                                                              "prompt_min_start": 0}})
+    assert rule(c) == ("argmax", 0)
+
+
 def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)

@@ -125,11 +125,12 @@ ORIGINAL_MEDIUM_STEPS["ant_dir_ood"] = ORIGINAL_MEDIUM_STEPS["ant_dir"]
 
 
 def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
-                    other_dt_steps: int, medium_steps: Tuple[int, ...]
-                    ) -> Dict[str, Dict[str, dict]]:
+                    other_dt_steps: int, medium_steps: Tuple[int, ...],
+                    prompt_rule: Dict[str, Any]) -> Dict[str, Dict[str, dict]]:
     """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
-    and Mixed) and the original's Medium checkpoints; default = a few CPU minutes (weak data,
-    for trying the pipeline; the paper's Medium rule); smoke = seconds plus MJX compile time."""
+    and Mixed), the original's Medium checkpoints and `prompt_rule` (meta_dt fields: how prompt
+    windows are chosen); default = a few CPU minutes (weak data, for trying the pipeline; the
+    paper's Medium rule); smoke = seconds plus MJX compile time."""
     other_data = dict(lr=other_lr, steps=other_dt_steps)
     return {
         "paper": {
@@ -146,7 +147,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
             # Mixed precision (float32 parameters, softmax and residual stream): these runs are
             # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
             "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps,
-                            compute_dtype="bfloat16"),
+                            compute_dtype="bfloat16", **prompt_rule),
             "meta_dt@expert": other_data,
             "meta_dt@mixed": other_data,
         },
@@ -167,6 +168,16 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
     }
 
 
+# The original's prompt windows (meta_dt/dataset.py:148, train_meta_dt.py:418-419): drawn with
+# probability proportional to the world model's error, among the windows that start at the
+# context horizon h = 4 or later. Eq. 4 (argmax over every window; the config's default) picks
+# start-up windows for most demos, whose z comes from a zero-padded context. Measured on
+# Cheetah-Vel, Medium, 5 seeds, one SAC run's data (experiments/results/
+# cheetah_vel_prompt_rule_h200): few-shot -135.67 +- 8.87 against argmax's -159.86 +- 6.47,
+# zero-shot -136.93 +- 4.79 against -133.57 +- 2.08. Envs not measured keep Eq. 4.
+ORIGINAL_PROMPT_RULE = dict(prompt_selection="proportional", prompt_min_start=4)
+_PAPER_PROMPT_RULES = {"cheetah_vel": ORIGINAL_PROMPT_RULE}
+
 # (SAC warm-up steps, Meta-DT learning rate and steps on Medium, the same on Expert and
 # Mixed): paper Tables 4 and 6.
 for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
@@ -175,7 +186,8 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
                     "ant_dir_ood": (2000, 5e-5, 500000, 5e-5, 500000),
                     "hopper_param": (10000, 5e-5, 100000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000, 5e-5, 100000)}.items():
-    _ENV_PRESETS[_env] = _mujoco_presets(*_args, ORIGINAL_MEDIUM_STEPS[_env])
+    _ENV_PRESETS[_env] = _mujoco_presets(*_args, ORIGINAL_MEDIUM_STEPS[_env],
+                                         _PAPER_PROMPT_RULES.get(_env, {}))
 
 
 def _metaworld_presets(lr: float, medium_steps: Tuple[int, ...]) -> Dict[str, Dict[str, dict]]:
