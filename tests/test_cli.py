@@ -9,14 +9,14 @@ import sys
 import jax
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 
 import envs
 from experiments.run import main
 from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.data.dataset import load_dataset
 from metadt_jax.cache import dataset_path, sac_record_path
-from metadt_jax.pipeline import CONCURRENT_GPU_SCHEDULE, use_concurrent_gpu_schedule
+from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, use_compilation_cache,
+                                 use_concurrent_gpu_schedule)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,22 +24,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POINT_ROBOT = envs.make("point_robot")
 
 
-def _cli(*args, cwd=None, programs=None):
-    """experiments.run in a new process; `programs`: the compiled-program folder it loads and
-    adds to (JAX_COMPILATION_CACHE_DIR) instead of CACHE/xla."""
+def _cli(*args, cwd=None):
+    """experiments.run in a new process. It inherits JAX_COMPILATION_CACHE_DIR, the test
+    session's one folder of compiled programs (tests/conftest.py), instead of CACHE/xla: JAX
+    keys an entry by the folder's absolute path too, so the runs of every test file share
+    programs by naming one folder."""
     return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=cwd or ROOT,
-                          capture_output=True, text=True, timeout=900, env=_env(programs))
-
-
-def _env(programs=None):
-    """The environment of a run in a new process. JAX keys a persistent-cache entry by the
-    folder's absolute path too (its GPU autotuning folder lies inside it and is a compile
-    option), so runs share programs by naming one folder, never by copying it."""
-    env = dict(os.environ)
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    if programs:
-        env["JAX_COMPILATION_CACHE_DIR"] = str(programs)
-    return env
+                          capture_output=True, text=True, timeout=900)
 
 
 @pytest.fixture(scope="module")
@@ -49,17 +40,7 @@ def smoke_run(tmp_path_factory):
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--out", out, "--cache", cache,
                 "--num-seeds", "2")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # The runs of this process load and add to the smoke run's programs too (JAX opened its
-    # cache at this process's first compile: reopen it there).
-    programs = os.path.join(cache, "xla")
-    previous = jax.config.jax_compilation_cache_dir
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("JAX_COMPILATION_CACHE_DIR", programs)
-        jax.config.update("jax_compilation_cache_dir", programs)
-        compilation_cache.reset_cache()
-        yield root, cache, out, proc
-    jax.config.update("jax_compilation_cache_dir", previous)
-    compilation_cache.reset_cache()
+    return root, cache, out, proc
 
 
 def test_smoke_pipeline_writes_results(smoke_run):
@@ -74,7 +55,9 @@ def test_smoke_pipeline_writes_results(smoke_run):
     assert set(results["stage_seconds"]) == {"datasets", "world_model", "meta_dt", "evaluation"}
     assert -20 * 3 < results["test_return_mean"] < 0
     assert json.load(open(os.path.join(out, "config.json")))["preset"] == "smoke"
-    assert os.listdir(os.path.join(smoke_run[1], "xla"))     # compiled programs persisted
+    # Its compiled programs persisted where JAX_COMPILATION_CACHE_DIR says (else CACHE/xla:
+    # test_compiled_programs_persist_under_the_cache_unless_a_folder_is_named).
+    assert os.listdir(os.environ["JAX_COMPILATION_CACHE_DIR"])
     assert "[sac]" in proc.stderr and "[meta_dt]" in proc.stderr   # progress lines
     # CSV and TensorBoard logs of every long stage.
     for stage in ("sac", "world_model", "meta_dt"):
@@ -109,11 +92,10 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
     in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are the
-    first run's, loaded from its cache (they are code, not results)."""
+    first run's, loaded from the session's folder of them (they are code, not results)."""
     _, cache, out, _ = smoke_run
     proc = _cli("--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
-                "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"),
-                programs=os.path.join(cache, "xla"))
+                "--out", str(tmp_path / "again"), "--cache", str(tmp_path / "cache"))
     assert proc.returncode == 0, proc.stderr[-2000:]
     a = json.load(open(os.path.join(out, "results.json")))
     b = json.load(open(tmp_path / "again" / "results.json"))
@@ -427,6 +409,24 @@ def test_dataset_of_another_env(capsys, tmp_path, smoke_run):
     assert not out.exists()
 
 
+def test_compiled_programs_persist_under_the_cache_unless_a_folder_is_named(tmp_path,
+                                                                          monkeypatch):
+    """The entry points' persistent XLA cache: CACHE/xla (absolute), unless
+    JAX_COMPILATION_CACHE_DIR names another folder, which is then kept."""
+    previous = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        monkeypatch.chdir(tmp_path)
+        use_compilation_cache("cache")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "cache" / "xla")
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "named"))
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "named"))
+        use_compilation_cache("cache")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "named")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", previous)
+
+
 def test_concurrent_gpu_schedule_keeps_the_users_xla_flags(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     use_concurrent_gpu_schedule()
@@ -487,39 +487,35 @@ def test_test_task_data_never_reaches_training(tmp_path, smoke_run):
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
-    """SIGKILL (then SIGTERM) a run in the middle of transformer training, rerun the same
-    command: it resumes from the partial checkpoint and ends with the same numbers as an
-    uninterrupted run."""
+    """SIGKILL a run in the middle of transformer training, rerun the same command and SIGTERM
+    that one too, rerun it again: each rerun resumes from the last saved state, and the run
+    ends with the same numbers as an uninterrupted one."""
     import signal
     import time
     _, cache, _, _ = smoke_run
     steps = 600   # 24 saved chunks of 25: the kill and SIGTERM below land inside training
     args = ["--env", "point_robot", "--preset", "smoke", "--quiet", "--checkpoint-every", "0",
             "--set", f"meta_dt.steps={steps}"]
+    # SIGTERM (preemption, `timeout`) with no periodic saves: the stage saves once more after
+    # the chunk in flight. Progress lines on (no --quiet) tell when training is under way.
+    no_saves = [x if x != "0" else "100000" for x in args]
+    no_saves.remove("--quiet")
 
-    programs = os.path.join(cache, "xla")   # all five runs load (and add to) one folder
-
-    def fresh_cache(name, world_model_of=None):
-        """Datasets reused, transformers trained anew; so is the world model, unless the
-        finished one of `world_model_of`'s cache (the stage before the one killed here) is
-        copied in, so that only the reference run trains one."""
-        _copy_cache(cache, tmp_path / name, "datasets")
-        if world_model_of:
-            for src in glob.glob(os.path.join(world_model_of, "models", "*", "world_model-*")):
-                if os.path.isdir(src):   # not the entry's lock file beside it
-                    shutil.copytree(src, tmp_path / name / os.path.relpath(src, world_model_of))
-        return str(tmp_path / name)
-
-    cache1 = fresh_cache("c1")
-    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1,
-                     programs=programs)
+    cache1 = str(_copy_cache(cache, tmp_path / "c1", "datasets"))
+    reference = _cli(*args, "--out", str(tmp_path / "ref"), "--cache", cache1)
     assert reference.returncode == 0, reference.stderr[-2000:]
-    assert glob.glob(os.path.join(cache1, "models", "*", "world_model-*"))
-    cache2 = fresh_cache("c2", world_model_of=cache1)
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args, "--out",
-                             str(tmp_path / "resumed"), "--cache", cache2], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            env=_env(programs))
+    world_models = glob.glob(os.path.join(cache1, "models", "*", "world_model-*"))
+    assert world_models
+    # Datasets and the finished world model (the stage before the one interrupted here)
+    # reused, so that only the reference run trains one; transformers trained anew.
+    cache2 = _copy_cache(cache, tmp_path / "c2", "datasets")
+    for src in world_models:
+        if os.path.isdir(src):   # not the entry's lock file beside it
+            shutil.copytree(src, cache2 / os.path.relpath(src, cache1))
+    out = str(tmp_path / "resumed")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args, "--out", out,
+                             "--cache", str(cache2)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
     deadline = time.time() + 600
     done_at_kill = None
     while time.time() < deadline and done_at_kill is None:
@@ -534,45 +530,35 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, smoke_run):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (tmp_path / "resumed" / "results.json").exists()
-    resumed = _cli(*args, "--out", str(tmp_path / "resumed"), "--cache", cache2,
-                   programs=programs)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert 0 < done_at_kill < steps
+
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *no_saves, "--out", out,
+                             "--cache", str(cache2)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stderr:                     # progress lines of the stages
+        seen.append(line)
+        if line.startswith("[meta_dt] ") and "resuming" not in line:   # training under way
+            proc.send_signal(signal.SIGTERM)
+            break
+    err = "".join(seen) + proc.stderr.read()
+    assert proc.wait(timeout=300) == 130
+    assert f"resuming at {done_at_kill}/{steps}" in err, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err
+    assert "stopped by SIGTERM at" in last and "state saved to" in last, last
+    done_at_term = int(last.split("stopped by SIGTERM at ")[1].split("/")[0])
+    assert done_at_kill < done_at_term < steps
+    assert not (tmp_path / "resumed" / "results.json").exists()
+
+    resumed = _cli(*no_saves, "--out", out, "--cache", str(cache2))
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"resuming at {done_at_term}/{steps}" in resumed.stderr
     a = json.load(open(tmp_path / "ref" / "results.json"))
     b = json.load(open(tmp_path / "resumed" / "results.json"))
     for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
                 "test_episode_returns"):
         assert a[key] == b[key], key
-
-    # SIGTERM (preemption, `timeout`) with no periodic saves: the stage saves once more after
-    # the chunk in flight, exits 130 with one line saying where it stopped, and the rerun
-    # continues from there to the same numbers.
-    no_saves = [x if x != "0" else "100000" for x in args]
-    no_saves.remove("--quiet")
-    cache3 = fresh_cache("c3", world_model_of=cache1)
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *no_saves, "--out",
-                             str(tmp_path / "termed"), "--cache", cache3], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(programs))
-    for line in proc.stderr:                     # progress lines of the stages
-        if line.startswith("[meta_dt] 1"):       # 1xx/600 steps: training is under way
-            proc.send_signal(signal.SIGTERM)
-            break
-    err = proc.stderr.read().strip().splitlines()
-    assert proc.wait(timeout=300) == 130
-    assert "Traceback" not in "\n".join(err)
-    assert "stopped by SIGTERM at" in err[-1] and "state saved to" in err[-1], err[-1]
-    done_at_term = int(err[-1].split("stopped by SIGTERM at ")[1].split("/")[0])
-    assert 0 < done_at_term < steps
-    assert not (tmp_path / "termed" / "results.json").exists()
-    resumed = _cli(*no_saves, "--out", str(tmp_path / "termed"), "--cache", cache3,
-                   programs=programs)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert f"resuming at {done_at_term}/{steps}" in resumed.stderr
-    c = json.load(open(tmp_path / "termed" / "results.json"))
-    for key in ("test_return_per_seed", "train_return_per_seed", "meta_dt_loss_curve",
-                "test_episode_returns"):
-        assert a[key] == c[key], key
 
 
 def test_nan_loss_stops_with_stage_and_step(capsys, tmp_path, smoke_run):

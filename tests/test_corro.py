@@ -21,9 +21,6 @@ from metadt_jax.core.errors import ConfigError
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Smaller SAC data than the smoke preset's (the baselines' stages are what these tests are for).
-FAST_DATA = ("--set", "sac.total_steps=200", "--set", "sac.save_every=100",
-             "--set", "sac.score_episodes=1", "--set", "sac.random_episodes=1")
 RESULT_KEYS = {"env", "mode", "dataset", "algo", "preset", "seed", "seeds", "config",
                "test_return_mean", "test_return_se", "test_return_per_seed",
                "test_return_per_task", "test_episode_returns", "train_return_mean",
@@ -190,7 +187,7 @@ def test_cli_end_to_end_smoke(tmp_path):
     out, cache = tmp_path / "out", tmp_path / "cache"
     proc = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "point_robot",
                            "--algo", "corro", "--preset", "smoke", "--num-seeds", "2",
-                           *FAST_DATA, "--out", str(out), "--cache", str(cache)],
+                           "--out", str(out), "--cache", str(cache)],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.load(open(out / "results.json"))

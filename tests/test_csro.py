@@ -19,9 +19,6 @@ from metadt_jax.configs import resolve
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Smaller SAC data than the smoke preset's (the baselines' stages are what these tests are for).
-FAST_DATA = ("--set", "sac.total_steps=200", "--set", "sac.save_every=100",
-             "--set", "sac.score_episodes=1", "--set", "sac.random_episodes=1")
 
 
 def test_gaussian_log_likelihood():
@@ -130,7 +127,7 @@ def test_cli_end_to_end_smoke(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "point_robot",
                            "--algo", "csro", "--mode", "few_shot", "--preset", "smoke",
-                           "--num-seeds", "2", *FAST_DATA, "--out", str(out), "--cache",
+                           "--num-seeds", "2", "--out", str(out), "--cache",
                            str(tmp_path / "cache")],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -143,7 +140,7 @@ def test_cli_end_to_end_smoke(tmp_path):
     # A second run of the other mode trains nothing again.
     proc = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "point_robot",
                            "--algo", "csro", "--preset", "smoke", "--num-seeds", "2",
-                           *FAST_DATA, "--out", str(tmp_path / "zero"), "--cache",
+                           "--out", str(tmp_path / "zero"), "--cache",
                            str(tmp_path / "cache")],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
