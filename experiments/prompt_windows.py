@@ -42,26 +42,22 @@ def window_placement(sums: np.ndarray, h: int, early: int) -> dict:
                 from_h[:, :early - h].sum(-1) / from_h.sum(-1))), 4)}
 
 
-def demo_window_sums(cfg, trained, cache: str) -> np.ndarray:
+def trained_demo_window_sums(cfg, trained, cache: str) -> np.ndarray:
     """[seed, task, demo, W] window error sums of the training tasks' demo trajectories."""
-    from metadt_jax.algos.meta_dt.prompt import prompt_window_sums
+    from metadt_jax.algos.meta_dt.train_transformer import demo_trajectory_ids, demo_window_sums
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
     from metadt_jax.cache import dataset_path
     from metadt_jax.data.dataset import load_dataset
-    from metadt_jax.data.sampling import top_return_episodes
     env = trained.env
     dataset = load_dataset(dataset_path(cache, cfg, cfg.dataset, env), env=env,
                            dataset_type=cfg.dataset)
     data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(trained.train_ids).items()}
-    ids = top_return_episodes(data["rewards"], cfg.meta_dt.demo_trajectories)
-    demos = [jax.vmap(lambda x, i: x[i])(data[name], ids)
-             for name in ("observations", "actions", "rewards", "next_observations")]
+    arrays = [data[name] for name in ("observations", "actions", "rewards", "next_observations")]
+    ids = demo_trajectory_ids(cfg.meta_dt, data["rewards"])
     wm = make_world_model_train(cfg.world_model, env.obs_dim).model
-    per_trajectory = lambda p, o, a, r, n: prompt_window_sums(wm, p, cfg.world_model,
-                                                              cfg.meta_dt, o, a, r, n)
-    every = jax.jit(jax.vmap(jax.vmap(jax.vmap(per_trajectory, (None, 0, 0, 0, 0)),
-                                      (None, 0, 0, 0, 0)), (0, None, None, None, None)))
-    return np.asarray(every(trained.params.world_model, *demos))
+    per_seed = lambda params: demo_window_sums(wm, params, cfg.world_model, cfg.meta_dt, ids,
+                                               *arrays)
+    return np.asarray(jax.jit(jax.vmap(per_seed))(trained.params.world_model))
 
 
 def main(argv=None) -> int:
@@ -89,7 +85,7 @@ def main(argv=None) -> int:
             raise UsageError(f"--early must be in ({h}, {windows}] (above the context horizon "
                              f"h, at most the number of prompt windows); got {args.early}")
         trained = load_trained(cfg, args.cache)
-        sums = demo_window_sums(cfg, trained, args.cache)
+        sums = trained_demo_window_sums(cfg, trained, args.cache)
         for seed, seed_sums in zip(trained.seeds, sums):
             print(json.dumps({"env": args.env, "seed": seed, "h": h,
                               **window_placement(seed_sums, h, args.early)}), flush=True)

@@ -45,6 +45,22 @@ def encode_episodes(wm, wm_params, wm_cfg: WorldModelConfig, obs, actions, rewar
     return z.reshape(obs.shape[:-1] + (z.shape[-1],))
 
 
+def demo_trajectory_ids(cfg: MetaDTConfig, rewards: jax.Array) -> jax.Array:
+    """D_demo (Alg. 2 lines 1-2): rewards [task, episode, T] -> the ids of each task's
+    `demo_trajectories` highest-return episodes [task, n_demo] (all of them, if fewer)."""
+    return top_return_episodes(rewards, min(cfg.demo_trajectories, rewards.shape[1]))
+
+
+def demo_window_sums(wm, wm_params, wm_cfg: WorldModelConfig, cfg: MetaDTConfig, demo_ids,
+                     obs, actions, rewards, next_obs) -> jax.Array:
+    """The world-model error of every prompt window of each demo trajectory (Eq. 4):
+    arrays [task, episode, T, ...], demo_ids [task, n_demo] -> [task, n_demo, T - k + 1]."""
+    take = lambda x: jax.vmap(lambda xi, ids: xi[ids])(x, demo_ids)  # [task, n_demo, ...]
+    return jax.vmap(jax.vmap(lambda o, a, r, n: prompt_window_sums(
+        wm, wm_params, wm_cfg, cfg, o, a, r, n)))(
+        take(obs), take(actions), take(rewards), take(next_obs))
+
+
 def prepare_training_data(cfg: MetaDTConfig, wm_cfg: WorldModelConfig, wm, wm_params,
                           data: Dict[str, jax.Array], normalizer: Normalizer,
                           action_high: float, rtg_scale: float,
@@ -56,19 +72,16 @@ def prepare_training_data(cfg: MetaDTConfig, wm_cfg: WorldModelConfig, wm, wm_pa
     act = jnp.asarray(data["actions"])
     rew = jnp.asarray(data["rewards"])
     nxt = jnp.asarray(data["next_observations"])
-    n_tasks, n_episodes, horizon = rew.shape
+    horizon = rew.shape[-1]
     if cfg.use_context:
         z = encode_episodes(wm, wm_params, wm_cfg, obs, act, rew, nxt)
     else:
         z = jnp.zeros(rew.shape + (wm_cfg.latent_dim,))
-    n_demo = min(cfg.demo_trajectories, n_episodes)
-    demo_ids = top_return_episodes(rew, n_demo)
+    demo_ids = demo_trajectory_ids(cfg, rew)
     if cfg.use_prompt and cfg.prompt_selection != "random":
-        take = lambda x: jax.vmap(lambda xi, ids: xi[ids])(x, demo_ids)  # [task, n_demo, ...]
-        sums = jax.vmap(jax.vmap(lambda o, a, r, n: prompt_window_sums(
-            wm, wm_params, wm_cfg, cfg, o, a, r, n)))(take(obs), take(act), take(rew), take(nxt))
+        sums = demo_window_sums(wm, wm_params, wm_cfg, cfg, demo_ids, obs, act, rew, nxt)
     else:
-        sums = jnp.zeros((n_tasks, n_demo, horizon - cfg.prompt_len + 1))
+        sums = jnp.zeros(demo_ids.shape + (horizon - cfg.prompt_len + 1,))
     returns = future_reward_histograms(rew, reward_edges) if cfg.return_token == "histogram" \
         else return_to_go(rew) / rtg_scale
     return DTData(normalizer(obs), act / action_high, returns, z, demo_ids, sums)
