@@ -40,15 +40,23 @@ def test_interleave_order():
 
 
 def test_dropout_mask_by_hand(monkeypatch):
-    """Element j of n takes the low 16 bits of word j when j < ceil(n/2), else the high 16 bits
-    of word j - ceil(n/2); it is dropped when they are below t = round(0.1 * 2^16) = 6554."""
-    lo, hi = np.array([0, 6553, 6554], np.uint32), np.array([65535, 6555, 7], np.uint32)
-    monkeypatch.setattr(jax.random, "bits", lambda key, shape, dtype: jnp.asarray(
-        (hi << 16) | lo, dtype))
-    x = jnp.arange(1.0, 6.0)
+    """On the last axis, element i takes the low 16 bits of word i // 2 for even i and the high
+    16 bits for odd i; it is dropped when they are below t = round(0.1 * 2^16) = 6554. The
+    words are drawn per row, [rows, ceil(n / 2)]."""
+    lo = np.array([[0, 6554, 65535], [6554, 1, 2]], np.uint32)
+    hi = np.array([[6553, 7, 0], [65535, 6554, 9]], np.uint32)
+    shapes = []
+
+    def bits(key, shape, dtype):
+        shapes.append(shape)
+        return jnp.asarray((hi << 16) | lo, dtype)
+    monkeypatch.setattr(jax.random, "bits", bits)
+    x = jnp.arange(1.0, 11.0).reshape(2, 5)          # an odd last axis: word 2's high half unused
     out = Dropout(0.1).apply({}, x, False, rngs={"dropout": jax.random.key(0)})
-    scale = 2 ** 16 / (2 ** 16 - 6554)
-    np.testing.assert_allclose(out, [0, 0, 3 * scale, 4 * scale, 5 * scale], rtol=1e-6)
+    assert shapes == [(2, 3)]
+    s = 2 ** 16 / (2 ** 16 - 6554)
+    np.testing.assert_allclose(out, [[0, 0, 3 * s, 0, 5 * s], [6 * s, 7 * s, 0, 9 * s, 0]],
+                               rtol=1e-6)
 
 
 def test_dropout_rate_scale_and_keys():

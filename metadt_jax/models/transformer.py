@@ -59,7 +59,10 @@ class Dropout(nn.Module):
 
     flax's Dropout draws a 32-bit uniform per element, and JAX's default threefry
     (partitionable) spends one hash per element whatever width is drawn: here one hash gives
-    two elements 16 bits each. An element is dropped when its 16 bits are below
+    two neighbours on the last axis 16 bits each (element i takes the low half of word i // 2
+    for even i, the high half for odd i). The words are drawn in the activation's shape with
+    the last axis halved, so the split is a broadcast and a shift that fuse into the mask's
+    kernel (no concatenation of the halves). An element is dropped when its 16 bits are below
     t = round(rate * 2^16), and the kept ones are scaled by 2^16 / (2^16 - t), so the output's
     expectation is the input exactly; the drop rate is t / 2^16 (0.1 -> 0.1000061)."""
     rate: float
@@ -69,8 +72,11 @@ class Dropout(nn.Module):
         if deterministic or self.rate == 0:
             return x
         threshold = min(round(self.rate * 2 ** 16), 2 ** 16 - 1)
-        words = jax.random.bits(self.make_rng("dropout"), ((x.size + 1) // 2,), jnp.uint32)
-        bits16 = jnp.concatenate([words & 0xFFFF, words >> 16])[:x.size].reshape(x.shape)
+        last = x.shape[-1]
+        words = jax.random.bits(self.make_rng("dropout"), x.shape[:-1] + ((last + 1) // 2,),
+                                jnp.uint32)                           # [..., ceil(last / 2)]
+        shifts = jnp.tile(jnp.array([0, 16], jnp.uint32), (last + 1) // 2)[:last]
+        bits16 = (jnp.repeat(words, 2, -1)[..., :last] >> shifts) & 0xFFFF   # x.shape
         scale = 2 ** 16 / (2 ** 16 - threshold)
         return jnp.where(bits16 >= threshold, x * scale, 0).astype(x.dtype)
 
