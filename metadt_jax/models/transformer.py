@@ -61,8 +61,8 @@ class Dropout(nn.Module):
     (partitionable) spends one hash per element whatever width is drawn: here one hash gives
     two neighbours on the last axis 16 bits each (element i takes the low half of word i // 2
     for even i, the high half for odd i). The words are drawn in the activation's shape with
-    the last axis halved, so the split is a broadcast and a shift that fuse into the mask's
-    kernel (no concatenation of the halves). An element is dropped when its 16 bits are below
+    the last axis halved, so the split is elementwise (a broadcast and a shift, which XLA can
+    fuse with the mask) rather than a concatenation of the halves and a reshape. An element is dropped when its 16 bits are below
     t = round(rate * 2^16), and the kept ones are scaled by 2^16 / (2^16 - t), so the output's
     expectation is the input exactly; the drop rate is t / 2^16 (0.1 -> 0.1000061)."""
     rate: float
