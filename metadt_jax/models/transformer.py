@@ -62,9 +62,10 @@ class Dropout(nn.Module):
     two neighbours on the last axis 16 bits each (element i takes the low half of word i // 2
     for even i, the high half for odd i). The words are drawn in the activation's shape with
     the last axis halved, so the split is elementwise (a broadcast and a shift, which XLA can
-    fuse with the mask) rather than a concatenation of the halves and a reshape. An element is dropped when its 16 bits are below
-    t = round(rate * 2^16), and the kept ones are scaled by 2^16 / (2^16 - t), so the output's
-    expectation is the input exactly; the drop rate is t / 2^16 (0.1 -> 0.1000061)."""
+    fuse with the mask) rather than a concatenation of the halves and a reshape. An element
+    is dropped when its 16 bits are below t = round(rate * 2^16), and the kept ones are scaled
+    by 2^16 / (2^16 - t), so the output's expectation is the input exactly; the drop rate is
+    t / 2^16 (0.1 -> 0.1000061)."""
     rate: float
 
     @nn.compact
@@ -75,7 +76,7 @@ class Dropout(nn.Module):
         last = x.shape[-1]
         words = jax.random.bits(self.make_rng("dropout"), x.shape[:-1] + ((last + 1) // 2,),
                                 jnp.uint32)                           # [..., ceil(last / 2)]
-        shifts = jnp.tile(jnp.array([0, 16], jnp.uint32), (last + 1) // 2)[:last]
+        shifts = jnp.arange(last, dtype=jnp.uint32) % 2 * 16        # 0, 16, 0, 16, ...
         bits16 = (jnp.repeat(words, 2, -1)[..., :last] >> shifts) & 0xFFFF   # x.shape
         scale = 2 ** 16 / (2 ** 16 - threshold)
         return jnp.where(bits16 >= threshold, x * scale, 0).astype(x.dtype)
