@@ -2,7 +2,9 @@
 
 Finds each results.json below DIR (a sweep or any tree of runs) and writes DIR/report.md:
 per (dataset, mode) a table in the paper's layout, envs as rows and algorithms as columns,
-mean ± standard error over seeds with the paper's figure beside ours
+mean ± standard error over seeds with the paper's figure beside ours (runs of one env and
+algorithm that differ in their config, e.g. sweeps with `--set`, each get a row named by the
+fields where they differ from the others' most common values)
 (experiments/paper_results.json, copied from the paper's tables), and a table per
 hyperparameter study. Runs trained with eval.eval_every > 0 also get return curves,
 DIR/curves/<env>-<dataset>-<mode>.png: the mean over seeds with a 95% bootstrap confidence
@@ -122,11 +124,49 @@ def _cell(mean: float, se: float, paper: Optional[Tuple[float, float]]) -> str:
     return f"{ours} ({paper[0]:.2f} ± {paper[1]:.2f})" if paper else f"{ours} (–)"
 
 
-def main_tables(runs: List[dict], paper: dict) -> List[str]:
+def _flat_config(run: dict) -> Dict[str, str]:
+    """The run's config.json (its results' "config") as "stage.field" -> value (JSON)."""
+    flat = {}
+    for key, value in (run.get("config") or {}).items():
+        for field, x in (value.items() if isinstance(value, dict) else [(None, value)]):
+            flat[key if field is None else f"{key}.{field}"] = json.dumps(x, sort_keys=True)
+    return flat
+
+
+def variant_labels(runs: List[dict], root: str) -> List[str]:
+    """One label per run: "" for a run alone in its (dataset, mode, env, algo); otherwise the
+    config fields ("stage.field=value, ...") where it differs from the most common value of
+    the runs beside it (the first in sorted order on a tie), or, where that leaves two runs
+    alike, its folder under root."""
+    groups: Dict[Tuple[str, str, str, str], List[int]] = defaultdict(list)
+    for i, r in enumerate(runs):
+        groups[(r["dataset"], r["mode"], r["env"], r["algo"])].append(i)
+    labels = [""] * len(runs)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        configs = [_flat_config(runs[i]) for i in members]
+        fields = sorted({f for c in configs for f in c})
+        common = {}
+        for f in fields:
+            values = sorted(c.get(f, "") for c in configs)
+            common[f] = max(values, key=values.count)
+        for i, c in zip(members, configs):
+            labels[i] = ", ".join(f"{f}={json.loads(c[f]) if c.get(f) else '-'}"
+                                  for f in fields if c.get(f, "") != common[f])
+        names = [labels[i] for i in members]
+        for i in members:
+            if names.count(labels[i]) > 1:
+                labels[i] = os.path.relpath(runs[i]["_dir"], root)
+    return labels
+
+
+def main_tables(runs: List[dict], paper: dict, root: str = "") -> List[str]:
     groups: Dict[Tuple[str, str], Dict[str, Dict[str, dict]]] = defaultdict(lambda: defaultdict(dict))
-    for r in runs:
-        if study_of(r) is None:
-            groups[(r["dataset"], r["mode"])][r["env"]][r["algo"]] = r
+    tabled = [r for r in runs if study_of(r) is None]
+    for r, label in zip(tabled, variant_labels(tabled, root)):
+        groups[(r["dataset"], r["mode"])][f"{r['env']} ({label})" if label else r["env"]][
+            r["algo"]] = r
     lines = []
     for (dataset, mode), by_env in sorted(groups.items()):
         algos = [a for a in ALGO_ORDER if any(a in row for row in by_env.values())]
@@ -137,7 +177,7 @@ def main_tables(runs: List[dict], paper: dict) -> List[str]:
             for algo in algos:
                 r = row.get(algo)
                 cells.append(_cell(r["test_return_mean"], r["test_return_se"],
-                                   paper_figure(paper, (env, dataset, mode, algo)))
+                                   paper_figure(paper, (r["env"], dataset, mode, algo)))
                              if r else "–")
             lines.append(f"| {env} | " + " | ".join(cells) + " |")
         seeds = sorted({len(r["seeds"]) for row in by_env.values() for r in row.values()})
@@ -224,7 +264,7 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS, video: bool = False
     lines = [f"# Results under {os.path.basename(os.path.abspath(root))}", "",
              f"{len(runs)} runs. Devices: "
              f"{', '.join(sorted({r.get('device', '?') for r in runs}))}.", ""]
-    lines += main_tables(runs, paper) + study_tables(runs, paper)
+    lines += main_tables(runs, paper, root) + study_tables(runs, paper)
     if curves:
         lines += ["## Curves (mean over seeds, 95% bootstrap CI)", ""]
         lines += [f"![{c}](curves/{c})" for c in curves] + [""]

@@ -89,6 +89,44 @@ def test_a_loaded_run_gives_its_results_again(tmp_path, smoke_run):
         load_trained(cfg, str(tmp_path / "empty"))
 
 
+def test_nearest_task_target_return_evaluates_the_trained_models_again(tmp_path, smoke_run):
+    """eval.target_return=nearest_train_task_best: the same models (evaluation settings are
+    not in their hash), each seed's training-task latents (mean z of each training task's
+    steps t >= 1 under that seed's world model) and best returns, and a run that only
+    evaluates."""
+    from metadt_jax import load_trained
+    from metadt_jax.algos.meta_dt.train_transformer import encode_episodes
+    _, cache, _, _ = smoke_run
+    rule = ["--set", "eval.target_return=nearest_train_task_best"]
+    cfg = resolve("point_robot", "smoke", num_seeds=2,
+                  overrides={"eval": {"target_return": "nearest_train_task_best"}})
+    trained = load_trained(cfg, cache)
+    data = load_dataset(dataset_path(cache, cfg, "medium", POINT_ROBOT), env=POINT_ROBOT,
+                        dataset_type="medium")
+    view = data.tasks_view(trained.train_ids)
+    assert trained.params.task_latents.shape == (2, 45, cfg.world_model.latent_dim)
+    from metadt_jax.algos.meta_dt.train_world_model import make_world_model
+    model = make_world_model(cfg.world_model, POINT_ROBOT.obs_dim)
+    seed1 = jax.tree.map(lambda x: x[1], trained.params.world_model)
+    z = np.asarray(encode_episodes(model, seed1, cfg.world_model, view["observations"],
+                                   view["actions"], view["rewards"],
+                                   view["next_observations"]))          # [45, ep, T, latent]
+    by_hand = np.stack([z[i, :, 1:].reshape(-1, z.shape[-1]).mean(0) for i in range(45)])
+    np.testing.assert_allclose(trained.params.task_latents[1], by_hand, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(trained.params.task_best_returns[0],
+                               np.asarray(view["rewards"]).sum(-1).max(1), rtol=1e-6)
+    models = sorted(glob.glob(os.path.join(cache, "models", "*", "*")))
+    out = tmp_path / "nearest"
+    assert main(["--env", "point_robot", "--preset", "smoke", "--num-seeds", "2", "--quiet",
+                 "--out", str(out), "--cache", cache, *rule]) == 0
+    assert sorted(glob.glob(os.path.join(cache, "models", "*", "*"))) == models
+    results = json.load(open(out / "results.json"))
+    assert results["config"]["eval"]["target_return"] == "nearest_train_task_best"
+    assert np.isfinite(results["test_episode_returns"]).all()
+    assert main(["--env", "point_robot", "--preset", "smoke", "--algo", "dt", "--quiet",
+                 "--out", str(tmp_path / "dt"), "--cache", cache, *rule]) == 2
+
+
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):
     """Everything regenerated from scratch (SAC data, world model, transformer, evaluation)
     in a fresh cache: the same numbers to the bit on CPU. Only the compiled programs are the

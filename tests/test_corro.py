@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs
 from metadt_jax.algos.td import corro
 from metadt_jax.algos.td.stages import TD_STAGES
 from metadt_jax.algos.td.td_agent import (TDBatch, critic_loss, make_td3bc, masked_mean,
@@ -18,6 +19,7 @@ from metadt_jax.algos.td.td_agent import (TDBatch, critic_loss, make_td3bc, mask
                                           td3bc_target, transition_stats)
 from metadt_jax.configs import ALGORITHMS, resolve
 from metadt_jax.core.errors import ConfigError
+from synthetic_data import write_synthetic_datasets
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -184,7 +186,11 @@ def test_config_stages_and_errors():
 
 
 def test_cli_end_to_end_smoke(tmp_path):
+    """The CLI on data made here (the data stage's own path is test_cli's): CORRO's three
+    stages train, log and evaluate, and the report places it beside the paper's figure."""
     out, cache = tmp_path / "out", tmp_path / "cache"
+    write_synthetic_datasets(resolve("point_robot", "smoke"), envs.make("point_robot"),
+                             str(cache))
     proc = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "point_robot",
                            "--algo", "corro", "--preset", "smoke", "--num-seeds", "2",
                            "--out", str(out), "--cache", str(cache)],

@@ -16,6 +16,7 @@ from metadt_jax.algos.td import csro
 from metadt_jax.algos.td.networks import Actor
 from metadt_jax.algos.td.td_agent import TDPolicy, make_td_evaluator, transition_stats
 from metadt_jax.configs import resolve
+from synthetic_data import write_synthetic_datasets
 from td_data import tiny_td_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -124,7 +125,11 @@ def test_aligned_evaluation_protocol():
 
 
 def test_cli_end_to_end_smoke(tmp_path):
+    """The CLI on data made here (the data stage's own path is test_cli's): CSRO trains and
+    evaluates few-shot, and the other mode then reuses its models."""
     out = tmp_path / "out"
+    write_synthetic_datasets(resolve("point_robot", "smoke"), envs.make("point_robot"),
+                             str(tmp_path / "cache"))
     proc = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "point_robot",
                            "--algo", "csro", "--mode", "few_shot", "--preset", "smoke",
                            "--num-seeds", "2", "--out", str(out), "--cache",

@@ -128,3 +128,34 @@ def test_few_shot_prompts_come_from_the_best_finished_episodes(setup):
                                   alone.actions)
     mixed = every.run_episode(params, task, key, bank(every, [worse, good]))
     assert np.abs(np.asarray(mixed.actions - alone.actions)).max() > 1e-4
+
+
+def test_target_return_at_nearest_training_task_by_hand(setup):
+    """G* per step: the best return of the training task whose mean z is nearest the mean
+    of the agent's z_1..z_t; z_0 alone at t = 0; one G* without task latents."""
+    from metadt_jax.algos.meta_dt.evaluate import target_return_at
+    _, _, _, params, _ = setup
+    assert float(target_return_at(params, jnp.zeros((4, 2)), 3)) == -5.0
+    lookup = params._replace(task_latents=jnp.array([[0.0, 0.0], [1.0, 1.0], [3.0, 3.0]]),
+                             task_best_returns=jnp.array([-10.0, -20.0, -30.0]))
+    z = jnp.array([[2.9, 3.1], [0.9, 1.2], [2.0, 1.6], [9.0, 9.0]])
+    assert float(target_return_at(lookup, z, 0)) == -30.0    # z_0 = (2.9, 3.1): task 2
+    assert float(target_return_at(lookup, z, 1)) == -20.0    # (0.9, 1.2): task 1
+    assert float(target_return_at(lookup, z, 2)) == -20.0    # mean (1.45, 1.4): task 1
+    assert float(target_return_at(lookup, z, 3)) == -30.0    # mean (3.97, 3.93): task 2
+
+
+def test_one_training_task_latent_gives_its_return_as_g_star(setup):
+    """With a single training task the per-step rule is that task's best return as one G*:
+    the same episode to the bit as target_return set to it."""
+    env, _, _, params, ev = setup
+    task = {"goal": jnp.array([0.3, -0.6])}
+    lookup = params._replace(task_latents=jnp.ones((1, WM.latent_dim)),
+                             task_best_returns=jnp.array([-7.5]))
+    fixed = params._replace(target_return=jnp.asarray(-7.5))
+    run = jax.jit(ev.run_episode)
+    a = run(lookup, task, jax.random.key(5), ev.empty_bank(1))
+    b = run(fixed, task, jax.random.key(5), ev.empty_bank(1))
+    np.testing.assert_array_equal(a.actions, b.actions)
+    c = run(params, task, jax.random.key(5), ev.empty_bank(1))   # G* = -5: another episode
+    assert not np.array_equal(np.asarray(a.actions), np.asarray(c.actions))

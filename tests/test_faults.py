@@ -324,8 +324,8 @@ def test_non_finite_returns_end_in_one_line_not_in_results(tmp_path, alone, caps
     cache = tmp_path / "cache"
     shutil.copytree(root / "cache0", cache)
     real = meta_dt_stages.policy_params
-    monkeypatch.setattr(meta_dt_stages, "policy_params", lambda dt, wm, data, n: real(
-        jax.tree.map(lambda x: x * jnp.nan, dt), wm, data, n))
+    monkeypatch.setattr(meta_dt_stages, "policy_params", lambda dt, wm, data, n, *latents:
+                        real(jax.tree.map(lambda x: x * jnp.nan, dt), wm, data, n, *latents))
     out = tmp_path / "out"
     assert main([*SMOKE, "--out", str(out), "--cache", str(cache)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -1,6 +1,9 @@
-"""MJX locomotion envs: one compiled, vmapped 200-step rollout per env (module-scoped), and
-every check reads from it: dims, NaN-free episodes, reward formulas by hand, physics parity
-with CPU MuJoCo, and per-task dynamics for hopper/walker."""
+"""MJX locomotion envs: one compiled, vmapped 200-step rollout per env (module-scoped; Cheetah-Dir
+reads Cheetah-Vel's physics with its own rewards), and every check reads from it: dims,
+NaN-free episodes, reward formulas by hand, physics parity with CPU MuJoCo, and per-task
+dynamics for hopper/walker."""
+from typing import NamedTuple
+
 import jax
 import mujoco
 import numpy as np
@@ -33,14 +36,44 @@ def _rollout(env, tasks, actions, key):
     return jax.jit(jax.vmap(one))(tasks)
 
 
-@pytest.fixture(scope="module", params=sorted(DIMS))
-def rollout(request):
-    env = envs.make(request.param)
+class _Physics(NamedTuple):
+    qpos: jax.Array   # what the reward functions read of a physics state
+
+
+def _shared_physics_records(env, tasks, actions, rec):
+    """Cheetah-Dir's records from Cheetah-Vel's rollout: one model, observation and step
+    (CheetahBase), so only the rewards differ, and those come from Cheetah-Dir's own reward
+    function applied to every step's states. One MJX compile fewer than a rollout of its own."""
+    reward = jax.vmap(jax.vmap(env.reward, in_axes=(0, 0, 0, None)), in_axes=(0, 0, None, 0))
+    rewards = reward(_Physics(rec["qpos"]), _Physics(rec["next_qpos"]), actions, tasks)
+    return dict(rec, reward=np.asarray(rewards))
+
+
+@pytest.fixture(scope="module")
+def cheetah_vel_records():
+    return _records(envs.make("cheetah_vel"))
+
+
+def _records(env):
     tasks = env.sample_tasks(jax.random.key(0), N_TASKS)
     actions = jax.random.uniform(jax.random.key(1), (env.episode_len, env.act_dim),
                                  minval=-1.0, maxval=1.0)
     rec = jax.tree.map(np.asarray, _rollout(env, tasks, actions, jax.random.key(2)))
     return env, jax.tree.map(np.asarray, tasks), np.asarray(actions), rec
+
+
+@pytest.fixture(scope="module", params=sorted(DIMS))
+def rollout(request):
+    if request.param == "cheetah_dir":
+        env = envs.make("cheetah_dir")
+        vel_env, _, actions, rec = request.getfixturevalue("cheetah_vel_records")
+        assert (type(env).__mro__[1], env.xml, env.frame_skip) == \
+            (type(vel_env).__mro__[1], vel_env.xml, vel_env.frame_skip)
+        tasks = jax.tree.map(np.asarray, env.sample_tasks(jax.random.key(0), N_TASKS))
+        return env, tasks, actions, _shared_physics_records(env, tasks, actions, rec)
+    if request.param == "cheetah_vel":
+        return request.getfixturevalue("cheetah_vel_records")
+    return _records(envs.make(request.param))
 
 
 def test_dims_and_no_nan(rollout):

@@ -27,8 +27,10 @@ def test_bootstrap_ci_by_hand():
     assert idx.shape == (3, 4) and idx.min() >= 0 and idx.max() < 4
 
 
-def _write_run(root, env, dataset, algo, mode, per_seed, curve=None, study=None):
-    parts = [root, env, dataset, algo, mode] + ([study] if study else [])
+def _write_run(root, env, dataset, algo, mode, per_seed, curve=None, study=None, config=None,
+               folder=None):
+    parts = [root, env, dataset, algo, mode] + ([study] if study else []) + \
+        ([folder] if folder else [])
     d = os.path.join(*parts)
     os.makedirs(d)
     per_seed = np.asarray(per_seed, float)
@@ -37,6 +39,8 @@ def _write_run(root, env, dataset, algo, mode, per_seed, curve=None, study=None)
               "test_return_mean": per_seed.mean(),
               "test_return_se": per_seed.std(ddof=1) / np.sqrt(len(per_seed)),
               "test_return_curve": {"steps": [], "per_seed": []}}
+    if config is not None:
+        result["config"] = config
     if curve is not None:
         result["test_return_curve"] = {"steps": [100, 200, 300], "per_seed": curve}
     with open(os.path.join(d, "results.json"), "w") as f:
@@ -64,6 +68,32 @@ def test_report_reproduces_the_table(tmp_path):
     png = os.path.join(root, "curves", "point_robot-medium-few_shot.png")
     assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert open(os.path.join(root, "report.md")).read() == text
+
+
+def test_runs_that_differ_in_config_get_a_row_each(tmp_path):
+    """Runs of one env and algorithm are not folded into one cell: each is a row named by the
+    fields where it differs from the most common values, or by its folder where none does."""
+    root = str(tmp_path / "sweeps")
+    base = {"env": "point_robot", "world_model": {"steps": 100, "lr": 0.001},
+            "eval": {"target_return": "train_task_best_mean"}}
+    longer = {**base, "world_model": {"steps": 500, "lr": 0.001}}
+    both = {**longer, "eval": {"target_return": "nearest_train_task_best"}}
+    for folder, config, per_seed in (("a", base, [-9.0, -11.0]), ("b", longer, [-8.0, -10.0]),
+                                     ("c", both, [-7.0, -7.0]), ("d", base, [-12.0, -12.0])):
+        _write_run(root, "point_robot", "medium", "meta_dt", "zero_shot", per_seed,
+                   config=config, folder=folder)
+    _write_run(root, "point_robot", "medium", "dt", "zero_shot", [-15.0, -15.0], config=base)
+    text = build_report(root)
+    rows = [line for line in text.splitlines() if line.startswith("| point_robot")]
+    assert rows == [
+        "| point_robot | – | -15.00 ± 0.00 (–) |",
+        "| point_robot (eval.target_return=nearest_train_task_best, world_model.steps=500) | "
+        "-7.00 ± 0.00 (-10.70 ± 0.30) | – |",
+        "| point_robot (point_robot/medium/meta_dt/zero_shot/a) | -10.00 ± 1.00 (-10.70 ± 0.30) "
+        "| – |",
+        "| point_robot (point_robot/medium/meta_dt/zero_shot/d) | -12.00 ± 0.00 (-10.70 ± 0.30) "
+        "| – |",
+        "| point_robot (world_model.steps=500) | -9.00 ± 1.00 (-10.70 ± 0.30) | – |"]
 
 
 def test_report_errors(tmp_path, capsys):

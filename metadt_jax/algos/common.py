@@ -20,7 +20,8 @@ from metadt_jax.core.locks import exclusive
 from metadt_jax.core.parallel import DataParallel
 from metadt_jax.core.resumable import LoopOptions, run_resumable
 from metadt_jax.data.dataset import OfflineDataset
-from metadt_jax.data.sampling import Normalizer, reward_bin_edges, state_normalizer, target_return
+from metadt_jax.data.sampling import (Normalizer, reward_bin_edges, state_normalizer,
+                                      target_return, task_best_returns)
 
 # Seed streams: each seed's key of a stage is fold_in(key(seed), stream). The evaluation's
 # stream is every family's, so their test episodes start from the same resets.
@@ -84,6 +85,7 @@ class TaskData(NamedTuple):
     normalizer: Normalizer             # state normalizer (mean, std [obs_dim])
     target_return: float               # G*
     reward_edges: jax.Array            # [bins + 1]
+    task_best_returns: np.ndarray      # [train task] each one's best offline return
 
 
 def task_data(cfg: RunConfig, dataset: OfflineDataset) -> TaskData:
@@ -93,7 +95,8 @@ def task_data(cfg: RunConfig, dataset: OfflineDataset) -> TaskData:
     train_data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(train_ids).items()}
     return TaskData(train_ids, test_ids, train_data, state_normalizer(train_data["observations"]),
                     target_return(train_data["rewards"], cfg.eval.target_return),
-                    reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins))
+                    reward_bin_edges(train_data["rewards"], cfg.meta_dt.histogram_bins),
+                    task_best_returns(train_data["rewards"]))
 
 
 @dataclasses.dataclass(frozen=True)

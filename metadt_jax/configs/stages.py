@@ -133,7 +133,10 @@ class EvalConfig:
     # it from the data's top few (Alg. 2 line 2) and the original's evaluation from its top 3
     # (train_meta_dt.py:411); 0 = every finished episode (the paper's pseudo-code).
     prompt_top_episodes: int = 1
-    target_return: str = "train_task_best_mean"   # G*, from training tasks only
+    # G*, from training tasks only: the mean (or max) over them of each one's best offline
+    # return, or, per step, the best return of the training task whose mean z is nearest the
+    # mean of the agent's own z so far ("nearest_train_task_best"; needs the world model).
+    target_return: str = "train_task_best_mean"
     train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
     eval_every: int = 0            # test return (both modes) every N training steps; 0 = end only
 
@@ -154,7 +157,7 @@ CHOICES = {
     "prompt_source": ("own_rollouts", "expert_demos"),
     "return_token": ("rtg", "histogram"),
     "compute_dtype": ("float32", "bfloat16"),
-    "target_return": ("train_task_best_mean", "train_task_best_max"),
+    "target_return": ("train_task_best_mean", "train_task_best_max", "nearest_train_task_best"),
     "zero_shot_model": ("prompted", "prompt_free"),
 }
 

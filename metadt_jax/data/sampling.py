@@ -109,10 +109,16 @@ def state_normalizer(train_observations: np.ndarray) -> Normalizer:
 
 def target_return(train_rewards: np.ndarray, statistic: str) -> float:
     """G* from training tasks only ([task, episode, time] rewards): the mean (or max) over
-    training tasks of each task's best offline return. The original used the test task's best
-    return, which leaks test-task knowledge."""
-    best = np.asarray(train_rewards).sum(-1).max(1)    # [task]
-    return float(best.mean() if statistic == "train_task_best_mean" else best.max())
+    training tasks of each task's best offline return (the mean also stands for the per-step
+    rule "nearest_train_task_best" where one number is reported). The original used the test
+    task's best return, which leaks test-task knowledge."""
+    best = task_best_returns(train_rewards)
+    return float(best.max() if statistic == "train_task_best_max" else best.mean())
+
+
+def task_best_returns(train_rewards: np.ndarray) -> np.ndarray:
+    """Each training task's best offline return: [task, episode, time] rewards -> [task]."""
+    return np.asarray(train_rewards).sum(-1).max(1)
 
 
 def top_return_episodes(rewards: jax.Array, n: int) -> jax.Array:

@@ -29,6 +29,10 @@ class PolicyParams(NamedTuple):
     obs_std: jax.Array        # [obs_dim]
     target_return: jax.Array  # [] G*, from training tasks
     reward_edges: jax.Array   # [bins + 1] histogram bins over training-task rewards
+    # eval.target_return = "nearest_train_task_best": each training task's mean z over its
+    # data [n_train, latent] and its best offline return [n_train]; None for one G*.
+    task_latents: Optional[jax.Array] = None
+    task_best_returns: Optional[jax.Array] = None
 
 
 class DemoBank(NamedTuple):
@@ -109,7 +113,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                                 past_reward_histogram(bufs["rew"], t, params.reward_edges))
             else:
                 # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
-                r_t = (params.target_return - achieved) / scale
+                g_star = target_return_at(params, bufs["z"].at[t].set(z_t), t)
+                r_t = (g_star - achieved) / scale
             rtg = bufs["rtg"].at[t].set(r_t)
             z = bufs["z"].at[t].set(z_t)
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
@@ -223,6 +228,19 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         return Evaluation(*jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks)))
 
     return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank)
+
+
+def target_return_at(params: PolicyParams, z: jax.Array, t) -> jax.Array:
+    """G* at step t: params.target_return, or with task latents the best offline return of
+    the training task whose mean z is nearest (squared distance) the mean of the agent's
+    z_1..z_t (z_0, of an all-zero context, at t = 0). z: [T, latent], filled up to t."""
+    if params.task_latents is None:
+        return params.target_return
+    steps = jnp.arange(z.shape[0])
+    own = jnp.where(t == 0, z[0], jnp.sum(z * ((steps >= 1) & (steps <= t))[:, None], 0) /
+                    jnp.maximum(t, 1))
+    nearest = jnp.argmin(jnp.sum(jnp.square(params.task_latents - own), -1))
+    return params.task_best_returns[nearest]
 
 
 def needs_expert_demos(dt_cfg: MetaDTConfig) -> bool:

@@ -19,7 +19,8 @@ from metadt_jax.algos.common import (EVAL_STREAM, FLOAT_BYTES, TRANSFORMER_STREA
                                      task_data, train_with_curves)
 from metadt_jax.algos.meta_dt.evaluate import (Evaluator, PolicyParams, make_evaluator,
                                                needs_expert_demos)
-from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train, prepare_training_data
+from metadt_jax.algos.meta_dt.train_transformer import (make_meta_dt_train, prepare_training_data,
+                                                       training_task_latents)
 from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
 from metadt_jax.cache import (dataset_path, model_dir, model_stage_dir, transformer_hash,
                               world_model_hash)
@@ -169,12 +170,26 @@ def dt_models(cfg: RunConfig, env, data: TaskData, folder: str, data_hash: str,
                     wm_target, dt_program, dt_target, evaluator)
 
 
-def policy_params(dt_params, wm_params, data: TaskData, n_seeds: int) -> PolicyParams:
-    """Every seed's PolicyParams (leading axis S), the statistics shared by all seeds."""
+def policy_params(dt_params, wm_params, data: TaskData, n_seeds: int,
+                  task_latents=None) -> PolicyParams:
+    """Every seed's PolicyParams (leading axis S), the statistics shared by all seeds;
+    `task_latents` [S, n_train, latent] (`task_latents_program`) for the per-step G* of
+    eval.target_return = "nearest_train_task_best", else None."""
     every_seed = lambda x: jnp.broadcast_to(x, (n_seeds,) + jnp.shape(x))
+    best = None if task_latents is None else every_seed(jnp.asarray(data.task_best_returns))
     return PolicyParams(dt_params, wm_params, every_seed(data.normalizer.mean),
                         every_seed(data.normalizer.std),
-                        jnp.full(n_seeds, data.target_return), every_seed(data.reward_edges))
+                        jnp.full(n_seeds, data.target_return), every_seed(data.reward_edges),
+                        task_latents, best)
+
+
+def task_latents_program(cfg: RunConfig, wm_model) -> Callable:
+    """(world-model params [S, ...], training data) -> each seed's training-task latents
+    [S, n_train, latent] when eval.target_return reads them, else None."""
+    if cfg.eval.target_return != "nearest_train_task_best":
+        return lambda wm_params, train_data: None
+    return jax.jit(jax.vmap(lambda p, d: training_task_latents(wm_model, p, cfg.world_model, d),
+                            in_axes=(0, None)))
 
 
 def expert_demos(cfg: RunConfig, env, cache: str, task_ids: np.ndarray):
@@ -246,7 +261,9 @@ def train_and_evaluate(job: FamilyJob):
                 for m in MODES}
     eval_keys = seed_keys(seeds, EVAL_STREAM)
     demos = expert_demos(cfg, env, job.cache, job.eval_ids)
-    policy_of = lambda dt_params, wm_params: policy_params(dt_params, wm_params, data, n_seeds)
+    latents_of = task_latents_program(cfg, wm_model)
+    policy_of = lambda dt_params, wm_params, latents: policy_params(dt_params, wm_params, data,
+                                                                    n_seeds, latents)
 
     # Compiled ahead on one device only: across several, the inputs' shardings would have to
     # match too.
@@ -260,7 +277,8 @@ def train_and_evaluate(job: FamilyJob):
             ahead["run"] = compile_ahead(dt_program.run, jax.eval_shape(dt_program.init, keys),
                                          dt_data_shapes, min(cfg.meta_dt.log_every,
                                                              cfg.meta_dt.steps))
-        policy_shapes = jax.eval_shape(policy_of, models.dt_target, wm_target)
+        policy_shapes = jax.eval_shape(policy_of, models.dt_target, wm_target,
+                                       jax.eval_shape(latents_of, wm_target, train_data))
         for mode in [cfg.mode] + [m for m in job.later_modes if m != cfg.mode]:
             ahead[f"evaluation {mode}"] = compile_ahead(run_eval[mode], policy_shapes,
                                                         eval_tasks, eval_keys, demos)
@@ -273,11 +291,12 @@ def train_and_evaluate(job: FamilyJob):
     t0 = time.perf_counter()
     wm_params = None if wm_target is None else cached_stage(
         models.wm_dir, models.wm_hash, wm_target, world_models, job.opts)[0]
+    latents = latents_of(wm_params, train_data)
     job.seconds["world_model"] = time.perf_counter() - t0
 
     test_only = lambda tree: jax.tree.map(lambda x: x[:job.n_test], tree)
     evaluate_test = lambda dt_params: mean_test_returns(
-        run_eval, policy_of(dt_params, wm_params), test_only(eval_tasks), eval_keys,
+        run_eval, policy_of(dt_params, wm_params, latents), test_only(eval_tasks), eval_keys,
         None if demos is None else test_only(demos))
 
     def transformers(opts):
@@ -297,7 +316,7 @@ def train_and_evaluate(job: FamilyJob):
     t0 = time.perf_counter()
     wait_for(f"evaluation {cfg.mode}")
     evaluation = jax.tree.map(np.asarray, run_eval[cfg.mode](
-        policy_of(dt_params, wm_params), eval_tasks, eval_keys, demos))
+        policy_of(dt_params, wm_params, latents), eval_tasks, eval_keys, demos))
     job.seconds["evaluation"] = time.perf_counter() - t0
     wait_for(*[f"evaluation {m}" for m in job.later_modes])   # in the XLA cache on return
     return evaluation, dt_meta["loss_curve"], dt_meta["test_return_curve"]
@@ -365,6 +384,7 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     wm_params = (None if models.wm_target is None else
                  load_tree(models.wm_dir, models.wm_target, models.wm_hash)[0])
     dt_params = load_tree(models.dt_dir, models.dt_target, models.dt_hash)[0]
+    latents = task_latents_program(cfg, models.wm_trainer.model)(wm_params, data.train_data)
     return TrainedPolicy(env, models.evaluator,
-                         policy_params(dt_params, wm_params, data, len(seeds)), seeds,
+                         policy_params(dt_params, wm_params, data, len(seeds), latents), seeds,
                          data.train_ids, data.test_ids)

@@ -45,6 +45,14 @@ def encode_episodes(wm, wm_params, wm_cfg: WorldModelConfig, obs, actions, rewar
     return z.reshape(obs.shape[:-1] + (z.shape[-1],))
 
 
+def training_task_latents(wm, wm_params, wm_cfg: WorldModelConfig, data: Dict[str, jax.Array]):
+    """Each training task's mean z over its data's steps t >= 1 (z_0 reads an all-zero
+    context, the same in every task): arrays [task, episode, T, ...] -> [task, latent]."""
+    z = encode_episodes(wm, wm_params, wm_cfg, data["observations"], data["actions"],
+                        data["rewards"], data["next_observations"])
+    return z[:, :, 1:].mean((1, 2))
+
+
 def demo_trajectory_ids(cfg: MetaDTConfig, rewards: jax.Array) -> jax.Array:
     """D_demo (Alg. 2 lines 1-2): rewards [task, episode, T] -> the ids of each task's
     `demo_trajectories` highest-return episodes [task, n_demo] (all of them, if fewer)."""
