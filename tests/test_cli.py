@@ -286,6 +286,8 @@ def _one_error_line(capsys, argv, match):
     (["--env", "point_robot", "--set", "meta_dt.prompt_len=9"], "meta_dt.prompt_len (k)"),
     (["--env", "point_robot", "--set", "world_model.context_horizon=0"], "context_horizon"),
     (["--env", "point_robot", "--set", "meta_dt.seq_len=0"], "meta_dt.seq_len (K)"),
+    (["--env", "point_robot", "--set", "eval.prompt_draw=once"],
+     "eval.prompt_draw must be one of per_step, per_episode"),
 ])
 def test_bad_input_one_clear_line(capsys, tmp_path, argv, match):
     out = tmp_path / "out"

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,6 +130,35 @@ def test_few_shot_prompts_come_from_the_best_finished_episodes(setup):
                                   alone.actions)
     mixed = every.run_episode(params, task, key, bank(every, [worse, good]))
     assert np.abs(np.asarray(mixed.actions - alone.actions)).max() > 1e-4
+
+
+def test_prompt_drawn_at_every_step_or_held_for_the_episode(setup):
+    """eval.prompt_draw: per step (Alg. 4 line 7) each step draws its bank entry and window
+    anew; per episode (the original's protocol) every step holds the draw per step makes at
+    step 0 under the same key, so step 0 acts the same. An empty bank gives no prompt."""
+    env, wm, dt, params, ev = setup
+    uniform = dataclasses.replace(DT, prompt_selection="random")   # windows drawn uniformly
+    evaluators = {draw: make_evaluator(env, WM, uniform, EvalConfig(prompt_top_episodes=0,
+                                                                    prompt_draw=draw), dt, wm)
+                  for draw in ("per_step", "per_episode")}
+    task = {"goal": jnp.array([-0.5, 0.1])}
+    episodes = [ev.run_episode(params, task, jax.random.key(i), ev.empty_bank(1))
+                for i in (10, 11)]
+    assert (np.asarray(episodes[0].prompt_ids) == -1).all()
+    assert (np.asarray(episodes[0].prompt_starts) == -1).all()
+    bank = ev.demo_bank(params, *[jnp.stack([getattr(e, f) for e in episodes])
+                                  for f in ("observations", "actions", "rewards")])
+    key = jax.random.key(12)
+    got = {draw: jax.jit(e.run_episode)(params, task, key, bank)
+           for draw, e in evaluators.items()}
+    ids, starts = np.asarray(got["per_step"].prompt_ids), np.asarray(got["per_step"].prompt_starts)
+    assert set(ids) == {0, 1} and len(set(starts)) > 5
+    assert starts.min() >= 0 and starts.max() <= env.episode_len - DT.prompt_len
+    np.testing.assert_array_equal(got["per_episode"].prompt_ids, np.full_like(ids, ids[0]))
+    np.testing.assert_array_equal(got["per_episode"].prompt_starts,
+                                  np.full_like(starts, starts[0]))
+    np.testing.assert_allclose(got["per_episode"].actions[0], got["per_step"].actions[0],
+                               rtol=1e-6)
 
 
 def test_target_return_at_nearest_training_task_by_hand(setup):

@@ -69,7 +69,6 @@ def ensure_datasets(cfg: RunConfig, env, cache: str, progress: bool,
     with exclusive(os.path.dirname(paths["medium"]), "the datasets", progress):
         _make_datasets(cfg, env, cache, progress, checkpoint_every_s, log_dir, paths)
     dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
-    dataset = load_dataset(paths[cfg.dataset], env=env, dataset_type=cfg.dataset)
     unlearned = sac_unlearned_tasks(dataset)
     if unlearned:
         # A warning about the data themselves, so also under --quiet and for cached datasets.

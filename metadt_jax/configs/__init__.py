@@ -258,6 +258,7 @@ def validate(cfg: RunConfig) -> None:
     check_choice("meta_dt.compute_dtype", m.compute_dtype, CHOICES["compute_dtype"])
     check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
     check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
+    check_choice("eval.prompt_draw", e.prompt_draw, CHOICES["prompt_draw"])
     check(e.target_return != "nearest_train_task_best" or m.use_context, "eval.target_return",
           "train_task_best_mean or train_task_best_max without the context encoder "
           "(nearest_train_task_best reads z)", e.target_return)

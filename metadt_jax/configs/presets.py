@@ -67,9 +67,11 @@ _ENV_PRESETS: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]] = {
 }
 
 
-# The original's dataset rollouts (get_datasets.py) act on the SAC policy's mode tanh(mean) on
-# the MuJoCo and Meta-World envs and sample it on Point-Robot only; the paper says neither, and
-# its figures come from those data. Every preset of an env generates its data the same way.
+# Dataset rollouts act on the SAC policy's mode tanh(mean) on the MuJoCo and Meta-World envs
+# and sample it on Point-Robot, as the original's first commit does (a047a85,
+# get_datasets.py:132,147); its released code samples on every env (d568100, :145), and the
+# paper says neither. Kept because measured: Cheetah-Vel Meta-DT -213.7 on mode data against
+# -269.6 on sampled data (README, deviations). Every preset of an env acts the same way.
 _MODE_ACTIONS = dict(rollout_actions="deterministic")
 
 # Shared by the MuJoCo and Meta-World presets (K = 20, k = 5 as in the paper, small width).
@@ -87,10 +89,11 @@ _SMOKE_LEARNERS = {
 # The original's Medium checkpoints, in env steps (NJU-RL/Meta-DT d568100, get_datasets.py):
 # the checkpoint of every task, or of each task id in turn, its data were rolled out of. The
 # paper presets take these, not the paper's 1/3-1/2 rule: the paper's figures were made on
-# such data. Our SAC makes one update per env step as the original's does, so a step count
-# names the same training budget; measured on Cheetah-Vel (README, deviations): the 60k
+# such data. Both SACs make one update per env step, but the original's keeps a 10k-transition
+# FIFO buffer and one env, ours the full buffer and 50 envs per task in lock step, so a step
+# count does not name the same policy; measured on Cheetah-Vel (README, deviations): our 60k
 # checkpoints score 0.70 on the random-to-expert scale of our runs (the 1/3-1/2 rule: 0.43),
-# and Meta-DT trained on them reaches the paper's figure. `datasets-only` reports the
+# and one seed of Meta-DT trained on them came within 9 of the paper's figure. `datasets-only` reports the
 # normalised score the rule gives on every env; `--set data.medium_checkpoint_steps=[]` is the
 # paper's rule, and a new rule re-rolls the datasets from the kept SAC checkpoints.
 ORIGINAL_MEDIUM_STEPS = {

@@ -51,9 +51,9 @@ class DatasetConfig:
     # Share of Expert episodes in the Mixed data (the rest are Medium).
     mixed_expert_fraction: float = 0.3
     # How the dataset rollouts and the checkpoint scores act: "stochastic" samples the SAC
-    # policy (the original's Point-Robot data), "deterministic" takes its mode tanh(mean) (the
-    # original's MuJoCo and Meta-World data, and their presets here; with the fixed entropy
-    # ratio 0.2 of Table 4, sampling costs Cheetah-Vel experts ~30 return).
+    # policy (the original's released code, every env), "deterministic" takes its mode
+    # tanh(mean) (its first commit's MuJoCo and Meta-World data, and their presets here; with
+    # the fixed entropy ratio 0.2 of Table 4, sampling costs Cheetah-Vel experts ~30 return).
     rollout_actions: str = "stochastic"
     seed: int = 0                  # seed of SAC and of the rollouts
 
@@ -133,6 +133,10 @@ class EvalConfig:
     # it from the data's top few (Alg. 2 line 2) and the original's evaluation from its top 3
     # (train_meta_dt.py:411); 0 = every finished episode (the paper's pseudo-code).
     prompt_top_episodes: int = 1
+    # When a few-shot prompt is drawn: anew at every step (Alg. 4 line 7), or once per episode,
+    # at its first step, and held to its end ("per_episode": the original, which draws one
+    # window before each test episode, train_meta_dt.py:411-423).
+    prompt_draw: str = "per_step"
     # G*, from training tasks only: the mean (or max) over them of each one's best offline
     # return, or, per step, the best return of the training task whose mean z is nearest the
     # mean of the agent's own z so far ("nearest_train_task_best"; needs the world model).
@@ -159,6 +163,7 @@ CHOICES = {
     "compute_dtype": ("float32", "bfloat16"),
     "target_return": ("train_task_best_mean", "train_task_best_max", "nearest_train_task_best"),
     "zero_shot_model": ("prompted", "prompt_free"),
+    "prompt_draw": ("per_step", "per_episode"),
 }
 
 

@@ -54,6 +54,10 @@ class Episode(NamedTuple):
     next_observations: jax.Array  # [T, obs_dim]
     z: jax.Array                  # [T, latent] the task representation used at each step
     frames: jax.Array             # [T + 1, F] env.frame after the reset and after each step
+    # Each step's prompt: the bank entry and window start it was cut from, -1 without one
+    # (empty bank, no prompt, or Prompt-DT's own last steps).
+    prompt_ids: jax.Array         # [T] int32
+    prompt_starts: jax.Array      # [T] int32
 
     def shown(self) -> ShownEpisode:
         return ShownEpisode(jnp.concatenate([self.observations[:1], self.next_observations]),
@@ -76,6 +80,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
     histogram = dt_cfg.return_token == "histogram"
     demo_prompts = dt_cfg.prompt_source == "expert_demos"
     top_episodes = eval_cfg.prompt_top_episodes
+    prompt_per_episode = eval_cfg.prompt_draw == "per_episode"
 
     def returns_of(params: PolicyParams, rewards):
         """The return slot of a finished trajectory: [T] -> [T] or [T, bins]."""
@@ -88,7 +93,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         state = env.reset(k_reset, task)
         bufs = dict(obs=jnp.zeros((T + 1, env.obs_dim)), act=jnp.zeros((T, env.act_dim)),
                     rew=jnp.zeros(T), rtg=jnp.zeros((T,) + return_shape(dt_cfg)),
-                    z=jnp.zeros((T, latent)),
+                    z=jnp.zeros((T, latent)), prompt_ids=jnp.full(T, -1, jnp.int32),
+                    prompt_starts=jnp.full(T, -1, jnp.int32),
                     frames=jnp.zeros((T + 1,) + env.frame(state).shape).at[0].set(
                         env.frame(state)))
         has_bank = bank.count > 0
@@ -120,12 +126,15 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
             main = step_window(rtg, norm_obs, bufs["act"] / high, t, K, z)
             prompt, prompt_on = None, has_bank.astype(jnp.float32)
+            prompt_id = prompt_start = jnp.full((), -1, jnp.int32)
             if dt_cfg.use_prompt:
                 # Alg. 4 line 7 / Alg. 3: a stored trajectory, then its window by the rule.
                 d = prompt_trajectory(bank, k_demo)
                 start = select_prompt_start(bank.window_sums[d], k_start,
                                             dt_cfg.prompt_selection, dt_cfg.prompt_min_start)
                 prompt = prompt_segment(bank.rtg[d], bank.obs[d], bank.actions[d], start, k)
+                prompt_id = jnp.where(has_bank, d, -1).astype(jnp.int32)
+                prompt_start = jnp.where(has_bank, start, -1).astype(jnp.int32)
                 if demo_prompts:
                     # Prompt-DT, aligned zero-shot (no demonstrations): its own last k steps.
                     own_prompt = step_window(rtg, norm_obs, bufs["act"] / high, t - 1, k)
@@ -136,13 +145,19 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             next_state = env.step(state, action)
             bufs = dict(obs=obs.at[t + 1].set(next_state.obs), act=bufs["act"].at[t].set(action),
                         rew=bufs["rew"].at[t].set(next_state.reward), rtg=rtg, z=z,
+                        prompt_ids=bufs["prompt_ids"].at[t].set(prompt_id),
+                        prompt_starts=bufs["prompt_starts"].at[t].set(prompt_start),
                         frames=bufs["frames"].at[t + 1].set(env.frame(next_state)))
             return (next_state, bufs, achieved + next_state.reward), None
 
-        (_, bufs, _), _ = jax.lax.scan(step, (state, bufs, 0.0),
-                                       (jnp.arange(T), jax.random.split(k_steps, T)))
+        step_keys = jax.random.split(k_steps, T)
+        if prompt_per_episode:
+            # Every step draws with step 0's key: the same trajectory and window throughout
+            # (the bank does not change within an episode).
+            step_keys = step_keys[jnp.zeros(T, jnp.int32)]
+        (_, bufs, _), _ = jax.lax.scan(step, (state, bufs, 0.0), (jnp.arange(T), step_keys))
         return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"],
-                       bufs["frames"])
+                       bufs["frames"], bufs["prompt_ids"], bufs["prompt_starts"])
 
     def prompt_trajectory(bank: DemoBank, key) -> jax.Array:
         """Index of the stored trajectory a prompt comes from: uniform over the bank's
