@@ -26,9 +26,10 @@ from synthetic_data import write_synthetic_datasets
 
 @pytest.fixture(scope="module")
 def cheetah_run(tmp_path_factory):
-    """A Cheetah-Vel smoke-preset run, two seeds, few-shot, on data made here."""
+    """A Cheetah-Vel smoke-preset run, one seed, few-shot, on data made here (the Point-Robot
+    run has two: on CPU each seed is its own copy of the training step, compiled again)."""
     root = tmp_path_factory.mktemp("cheetah")
-    cfg = resolve("cheetah_vel", "smoke", mode="few_shot", num_seeds=2)
+    cfg = resolve("cheetah_vel", "smoke", mode="few_shot", num_seeds=1)
     env = envs.make("cheetah_vel")
     write_synthetic_datasets(cfg, env, str(root / "cache"))
     results = run(cfg, str(root / "run"), cache=str(root / "cache"), progress=False)
@@ -110,7 +111,7 @@ def test_cheetah_vel_pictures_and_no_video_without_gl(cheetah_run, tmp_path, cap
     np.testing.assert_allclose(drawn["traces"]["targets"]["forward velocity"], targets)
     # episodes.npz holds qpos per step (frames) for rendering: [S, task, T + 1, nq].
     with np.load(os.path.join(run_dir, EPISODES_FILE)) as f:
-        assert f["frames"].shape == (2, 5, 201, 9)
+        assert f["frames"].shape == (1, 5, 201, 9)
         velocity = np.asarray(drawn["traces"]["agent"]["forward velocity"])
         np.testing.assert_allclose(velocity, f["observations"][..., 8], rtol=1e-4, atol=1e-4)
     # --video without an OpenGL backend: one line, and the report is still written.
