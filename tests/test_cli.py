@@ -96,6 +96,7 @@ def test_nearest_task_target_return_evaluates_the_trained_models_again(tmp_path,
     evaluates."""
     from metadt_jax import load_trained
     from metadt_jax.algos.meta_dt.train_transformer import encode_episodes
+    from metadt_jax.algos.meta_dt.train_world_model import make_world_model
     _, cache, _, _ = smoke_run
     rule = ["--set", "eval.target_return=nearest_train_task_best"]
     cfg = resolve("point_robot", "smoke", num_seeds=2,
@@ -105,7 +106,6 @@ def test_nearest_task_target_return_evaluates_the_trained_models_again(tmp_path,
                         dataset_type="medium")
     view = data.tasks_view(trained.train_ids)
     assert trained.params.task_latents.shape == (2, 45, cfg.world_model.latent_dim)
-    from metadt_jax.algos.meta_dt.train_world_model import make_world_model
     model = make_world_model(cfg.world_model, POINT_ROBOT.obs_dim)
     seed1 = jax.tree.map(lambda x: x[1], trained.params.world_model)
     z = np.asarray(encode_episodes(model, seed1, cfg.world_model, view["observations"],

@@ -67,8 +67,11 @@ def rollout(request):
     if request.param == "cheetah_dir":
         env = envs.make("cheetah_dir")
         vel_env, _, actions, rec = request.getfixturevalue("cheetah_vel_records")
-        assert (type(env).__mro__[1], env.xml, env.frame_skip) == \
-            (type(vel_env).__mro__[1], vel_env.xml, vel_env.frame_skip)
+        # What the sharing rests on: the same model file, frame skip, reset, step and
+        # observation code; only the reward is Cheetah-Dir's own.
+        assert (env.xml, env.frame_skip) == (vel_env.xml, vel_env.frame_skip)
+        for method in ("reset", "step", "observe"):
+            assert getattr(type(env), method) is getattr(type(vel_env), method), method
         tasks = jax.tree.map(np.asarray, env.sample_tasks(jax.random.key(0), N_TASKS))
         return env, tasks, actions, _shared_physics_records(env, tasks, actions, rec)
     if request.param == "cheetah_vel":

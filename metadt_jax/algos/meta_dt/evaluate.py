@@ -112,6 +112,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                 z_t = world_model.apply(params.world_model, ctx, method=world_model.encode)
             else:
                 z_t = jnp.zeros(latent)
+            z = bufs["z"].at[t].set(z_t)
             if histogram:
                 # The reference's future-reward histogram at t (few-shot), or, with no
                 # reference (aligned zero-shot), the histogram of the rewards so far.
@@ -119,10 +120,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                                 past_reward_histogram(bufs["rew"], t, params.reward_edges))
             else:
                 # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
-                g_star = target_return_at(params, bufs["z"].at[t].set(z_t), t)
-                r_t = (g_star - achieved) / scale
+                r_t = (target_return_at(params, z, t) - achieved) / scale
             rtg = bufs["rtg"].at[t].set(r_t)
-            z = bufs["z"].at[t].set(z_t)
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
             main = step_window(rtg, norm_obs, bufs["act"] / high, t, K, z)
             prompt, prompt_on = None, has_bank.astype(jnp.float32)
