@@ -123,8 +123,10 @@ def test_nearest_task_target_return_evaluates_the_trained_models_again(tmp_path,
     results = json.load(open(out / "results.json"))
     assert results["config"]["eval"]["target_return"] == "nearest_train_task_best"
     assert np.isfinite(results["test_episode_returns"]).all()
-    assert main(["--env", "point_robot", "--preset", "smoke", "--algo", "dt", "--quiet",
-                 "--out", str(tmp_path / "dt"), "--cache", cache, *rule]) == 2
+    for reads_z in ("nearest_train_task_best", "max_mean_nearest_train_task_best"):
+        assert main(["--env", "point_robot", "--preset", "smoke", "--algo", "dt", "--quiet",
+                     "--out", str(tmp_path / "dt"), "--cache", cache,
+                     "--set", f"eval.target_return={reads_z}"]) == 2
 
 
 def test_same_seed_and_config_give_bit_identical_numbers(tmp_path, smoke_run):

@@ -174,6 +174,11 @@ def test_target_return_at_nearest_training_task_by_hand(setup):
     assert float(target_return_at(lookup, z, 1)) == -20.0    # (0.9, 1.2): task 1
     assert float(target_return_at(lookup, z, 2)) == -20.0    # mean (1.45, 1.4): task 1
     assert float(target_return_at(lookup, z, 3)) == -30.0    # mean (3.97, 3.93): task 2
+    # Raised to the training tasks' mean best (params.target_return, -5 here; -25 below).
+    assert float(target_return_at(lookup, z, 3, at_least_mean=True)) == -5.0
+    floor = lookup._replace(target_return=jnp.float32(-25.0))
+    assert float(target_return_at(floor, z, 1, at_least_mean=True)) == -20.0  # task 1 above
+    assert float(target_return_at(floor, z, 3, at_least_mean=True)) == -25.0  # task 2 below
 
 
 def test_one_training_task_latent_gives_its_return_as_g_star(setup):

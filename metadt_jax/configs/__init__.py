@@ -16,8 +16,8 @@ from envs.registry import UnknownNameError
 from metadt_jax.configs.algorithms import ALGORITHMS, Algorithm, own_stage_classes
 from metadt_jax.configs.presets import (ORIGINAL_MEDIUM_STEPS, PRESETS, env_presets,
                                         preset_stage_fields)
-from metadt_jax.configs.stages import (CHOICES, DATASETS, HASH_OMITS_DEFAULT, MODES,
-                                       ROLLOUT_ACTIONS, DatasetConfig, EvalConfig, MetaDTConfig,
+from metadt_jax.configs.stages import (CHOICES, DATASETS, HASH_OMITS_DEFAULT,
+                                       LATENT_TARGET_RETURNS, MODES, ROLLOUT_ACTIONS, DatasetConfig, EvalConfig, MetaDTConfig,
                                        SACConfig, SplitConfig, WorldModelConfig,
                                        checkpoint_layout)
 from metadt_jax.core.checks import (as_field_value, check, check_choice, check_field_types,
@@ -259,9 +259,9 @@ def validate(cfg: RunConfig) -> None:
     check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
     check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
     check_choice("eval.prompt_draw", e.prompt_draw, CHOICES["prompt_draw"])
-    check(e.target_return != "nearest_train_task_best" or m.use_context, "eval.target_return",
+    check(e.target_return not in LATENT_TARGET_RETURNS or m.use_context, "eval.target_return",
           "train_task_best_mean or train_task_best_max without the context encoder "
-          "(nearest_train_task_best reads z)", e.target_return)
+          f"({' and '.join(LATENT_TARGET_RETURNS)} read z)", e.target_return)
     # The algorithm's own checks: its stages' ranges, and what bounds eval.eval_every.
     ALGORITHMS.get(cfg.algo).validate(cfg)
 
@@ -275,7 +275,8 @@ def stage_hash(*parts: Any) -> str:
 
 
 
-__all__ = ["ALGORITHMS", "Algorithm", "CHOICES", "DATASETS", "HASH_OMITS_DEFAULT", "MODES",
+__all__ = ["ALGORITHMS", "Algorithm", "CHOICES", "DATASETS", "HASH_OMITS_DEFAULT",
+           "LATENT_TARGET_RETURNS", "MODES",
            "ORIGINAL_MEDIUM_STEPS", "PRESETS", "ROLLOUT_ACTIONS", "SHARED_STAGES",
            "DatasetConfig", "EvalConfig", "MetaDTConfig", "RunConfig", "SACConfig",
            "SplitConfig", "WorldModelConfig", "algo_names", "check_algo", "env_presets",

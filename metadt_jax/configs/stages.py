@@ -139,7 +139,10 @@ class EvalConfig:
     prompt_draw: str = "per_step"
     # G*, from training tasks only: the mean (or max) over them of each one's best offline
     # return, or, per step, the best return of the training task whose mean z is nearest the
-    # mean of the agent's own z so far ("nearest_train_task_best"; needs the world model).
+    # mean of the agent's own z so far ("nearest_train_task_best"; needs the world model), or
+    # the larger of that and the mean ("max_mean_nearest_train_task_best": never a target
+    # below what the inferred task's data already reach, which the return token would read
+    # as another task, yet above the data where they are poor).
     target_return: str = "train_task_best_mean"
     train_tasks_evaluated: int = 5  # training tasks also evaluated (train_return_mean)
     eval_every: int = 0            # test return (both modes) every N training steps; 0 = end only
@@ -153,6 +156,8 @@ class SplitConfig:
 
 
 MODES = ("zero_shot", "few_shot")
+# eval.target_return rules that read the training tasks' mean z at every step.
+LATENT_TARGET_RETURNS = ("nearest_train_task_best", "max_mean_nearest_train_task_best")
 DATASETS = ("medium", "expert", "mixed")
 CHOICES = {
     "decoders": ("both", "reward", "transition"),
@@ -161,7 +166,8 @@ CHOICES = {
     "prompt_source": ("own_rollouts", "expert_demos"),
     "return_token": ("rtg", "histogram"),
     "compute_dtype": ("float32", "bfloat16"),
-    "target_return": ("train_task_best_mean", "train_task_best_max", "nearest_train_task_best"),
+    "target_return": ("train_task_best_mean", "train_task_best_max", "nearest_train_task_best",
+                      "max_mean_nearest_train_task_best"),
     "zero_shot_model": ("prompted", "prompt_free"),
     "prompt_draw": ("per_step", "per_episode"),
 }

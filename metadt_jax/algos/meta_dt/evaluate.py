@@ -29,8 +29,8 @@ class PolicyParams(NamedTuple):
     obs_std: jax.Array        # [obs_dim]
     target_return: jax.Array  # [] G*, from training tasks
     reward_edges: jax.Array   # [bins + 1] histogram bins over training-task rewards
-    # eval.target_return = "nearest_train_task_best": each training task's mean z over its
-    # data [n_train, latent] and its best offline return [n_train]; None for one G*.
+    # eval.target_return in LATENT_TARGET_RETURNS: each training task's mean z over its data
+    # [n_train, latent] and its best offline return [n_train]; None for one G*.
     task_latents: Optional[jax.Array] = None
     task_best_returns: Optional[jax.Array] = None
 
@@ -81,6 +81,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
     demo_prompts = dt_cfg.prompt_source == "expert_demos"
     top_episodes = eval_cfg.prompt_top_episodes
     prompt_per_episode = eval_cfg.prompt_draw == "per_episode"
+    at_least_mean = eval_cfg.target_return == "max_mean_nearest_train_task_best"
 
     def returns_of(params: PolicyParams, rewards):
         """The return slot of a finished trajectory: [T] -> [T] or [T, bins]."""
@@ -120,7 +121,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                                 past_reward_histogram(bufs["rew"], t, params.reward_edges))
             else:
                 # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
-                r_t = (target_return_at(params, z, t) - achieved) / scale
+                r_t = (target_return_at(params, z, t, at_least_mean) - achieved) / scale
             rtg = bufs["rtg"].at[t].set(r_t)
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
             main = step_window(rtg, norm_obs, bufs["act"] / high, t, K, z)
@@ -244,17 +245,20 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
     return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank)
 
 
-def target_return_at(params: PolicyParams, z: jax.Array, t) -> jax.Array:
+def target_return_at(params: PolicyParams, z: jax.Array, t,
+                     at_least_mean: bool = False) -> jax.Array:
     """G* at step t: params.target_return, or with task latents the best offline return of
     the training task whose mean z is nearest (squared distance) the mean of the agent's
-    z_1..z_t (z_0, of an all-zero context, at t = 0). z: [T, latent], filled up to t."""
+    z_1..z_t (z_0, of an all-zero context, at t = 0), raised to params.target_return (the
+    training tasks' mean best) where `at_least_mean`. z: [T, latent], filled up to t."""
     if params.task_latents is None:
         return params.target_return
     steps = jnp.arange(z.shape[0])
     own = jnp.where(t == 0, z[0], jnp.sum(z * ((steps >= 1) & (steps <= t))[:, None], 0) /
                     jnp.maximum(t, 1))
     nearest = jnp.argmin(jnp.sum(jnp.square(params.task_latents - own), -1))
-    return params.task_best_returns[nearest]
+    best = params.task_best_returns[nearest]
+    return jnp.maximum(best, params.target_return) if at_least_mean else best
 
 
 def needs_expert_demos(dt_cfg: MetaDTConfig) -> bool:

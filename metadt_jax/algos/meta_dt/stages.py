@@ -24,7 +24,7 @@ from metadt_jax.algos.meta_dt.train_transformer import (make_meta_dt_train, prep
 from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
 from metadt_jax.cache import (dataset_path, model_dir, model_stage_dir, transformer_hash,
                               world_model_hash)
-from metadt_jax.configs import MODES, RunConfig, check_algo
+from metadt_jax.configs import LATENT_TARGET_RETURNS, MODES, RunConfig, check_algo
 from metadt_jax.core.checkpoint import has_checkpoint, load_tree
 from metadt_jax.core.compile_ahead import compile_ahead
 from metadt_jax.core.errors import ConfigError
@@ -174,7 +174,7 @@ def policy_params(dt_params, wm_params, data: TaskData, n_seeds: int,
                   task_latents=None) -> PolicyParams:
     """Every seed's PolicyParams (leading axis S), the statistics shared by all seeds;
     `task_latents` [S, n_train, latent] (`task_latents_program`) for the per-step G* of
-    eval.target_return = "nearest_train_task_best", else None."""
+    eval.target_return in LATENT_TARGET_RETURNS, else None."""
     every_seed = lambda x: jnp.broadcast_to(x, (n_seeds,) + jnp.shape(x))
     best = None if task_latents is None else every_seed(jnp.asarray(data.task_best_returns))
     return PolicyParams(dt_params, wm_params, every_seed(data.normalizer.mean),
@@ -186,7 +186,7 @@ def policy_params(dt_params, wm_params, data: TaskData, n_seeds: int,
 def task_latents_program(cfg: RunConfig, wm_model) -> Callable:
     """(world-model params [S, ...], training data) -> each seed's training-task latents
     [S, n_train, latent] when eval.target_return reads them, else None."""
-    if cfg.eval.target_return != "nearest_train_task_best":
+    if cfg.eval.target_return not in LATENT_TARGET_RETURNS:
         return lambda wm_params, train_data: None
     return jax.jit(jax.vmap(lambda p, d: training_task_latents(wm_model, p, cfg.world_model, d),
                             in_axes=(0, None)))
