@@ -154,7 +154,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
     record = per_task_record(env, shown.observations, shown.rewards,
                               shown_episode(cfg.mode, np.shape(evaluation.returns)[-1]),
                               env.task_split().select(data.test_ids), data.test_ids, dataset,
-                              expert)
+                              expert, shown.target_returns)
     return _write_results(cfg, out_dir, dataset, data.train_ids, data.test_ids, train_eval_ids,
                           np.asarray(evaluation.returns), losses, curve, seconds,
                           data.target_return, dp.n_devices, record, shown)
@@ -213,7 +213,7 @@ def _write_results(cfg: RunConfig, out_dir: str, dataset: OfflineDataset, train_
     write_json(os.path.join(out_dir, "config.json"), cfg.to_dict())
     with atomic_path(os.path.join(out_dir, EPISODES_FILE)) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, **shown._asdict())
+            np.savez(f, **{k: v for k, v in shown._asdict().items() if v is not None})
     write_json(os.path.join(out_dir, "results.json"), results)
     return results
 

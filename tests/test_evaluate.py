@@ -193,5 +193,6 @@ def test_one_training_task_latent_gives_its_return_as_g_star(setup):
     a = run(lookup, task, jax.random.key(5), ev.empty_bank(1))
     b = run(fixed, task, jax.random.key(5), ev.empty_bank(1))
     np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.target_returns, np.full(a.rewards.shape, -7.5))
     c = run(params, task, jax.random.key(5), ev.empty_bank(1))   # G* = -5: another episode
     assert not np.array_equal(np.asarray(a.actions), np.asarray(c.actions))

@@ -92,6 +92,9 @@ def test_point_robot_pictures(point_robot_run, tmp_path):
     run_dir, results = point_robot_run
     drawn = _check_pictures(run_dir, results, ["position"])
     assert drawn["traces"]["episode"] == 0                          # zero-shot: episode 0
+    # Meta-DT's G* at every step of the shown episodes: one training-task figure here.
+    np.testing.assert_allclose(results["test_tasks"]["traces"]["agent_target_return"],
+                               np.full((2, 5, 20), results["target_return"]), rtol=1e-4)
     paths = np.asarray(drawn["traces"]["agent"]["position"])      # [S, task, T + 1, 2]
     assert paths.shape == (2, 5, 21, 2) and np.all(paths[:, :, 0] == 0)   # from the origin
     goals = envs.make("point_robot").task_split().select(results["test_task_ids"])["goal"]

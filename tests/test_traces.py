@@ -109,4 +109,8 @@ def test_test_task_record_by_hand():
     # Five significant digits: 3 x 0.123456789 = 0.370370367 -> 0.37037.
     assert traces["agent"]["position"][1][0][3] == [0.37037, 0.37037]
     assert traces["agent_reward"][0][0] == [-0.33333] * 3
+    assert traces["agent_target_return"] is None        # a family without a return token
+    g_star = np.full((2, 2, 3), -4.123456)
+    assert per_task_record(env, shown_obs, shown_rewards, 1, tasks, np.array([1, 2]), data,
+                           None, g_star)["traces"]["agent_target_return"][1][0] == [-4.1235] * 3
     assert rounded(np.array([123456.7, -0.000123456])) == [123460.0, -0.00012346]

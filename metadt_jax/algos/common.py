@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-from typing import Any, Callable, Dict, List, NamedTuple, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +60,9 @@ class ShownEpisode(NamedTuple):
     observations: jax.Array   # [task, T + 1, obs_dim] the reset's, then after each step
     frames: jax.Array         # [task, T + 1, F] env.frame of the same states (MJX: qpos)
     rewards: jax.Array        # [task, T]
+    # The G* each step's return token came from [task, T] (return-conditioned families whose
+    # return slot is a return-to-go); None otherwise.
+    target_returns: Optional[jax.Array] = None
 
 
 class Evaluation(NamedTuple):

@@ -59,11 +59,13 @@ def dataset_traces(env, dataset: OfflineDataset, task_ids: np.ndarray, tasks: An
 
 def per_task_record(env, shown_observations: np.ndarray, shown_rewards: np.ndarray,
                      shown_index: int, tasks: Any, task_ids: np.ndarray, data: OfflineDataset,
-                     expert: Optional[OfflineDataset]) -> Dict[str, Any]:
+                     expert: Optional[OfflineDataset],
+                     shown_target_returns: Optional[np.ndarray] = None) -> Dict[str, Any]:
     """results.json's per-test-task record for the report. shown_observations [S, task, T + 1,
     obs_dim] and shown_rewards [S, task, T]: every seed's shown episode (its index among the
     task's evaluation episodes: shown_index) of the test tasks `task_ids` (parameters `tasks`,
-    leading axis task). `data`: the run's dataset; `expert`: the Expert dataset, if made."""
+    leading axis task), and the G* of each of its steps [S, task, T] where the family has one.
+    `data`: the run's dataset; `expert`: the Expert dataset, if made."""
     sac = data.metadata.get("sac") or {}
     per_task = lambda name: ([float(v) for v in np.asarray(sac[name])[task_ids]]
                              if sac.get(name) is not None else None)
@@ -75,6 +77,8 @@ def per_task_record(env, shown_observations: np.ndarray, shown_rewards: np.ndarr
               "agent": {name: rounded(v) for name, v in
                         episode_traces(env, shown_observations, tasks).items()},
               "agent_reward": rounded(shown_rewards),
+              "agent_target_return": (rounded(shown_target_returns)
+                                      if shown_target_returns is not None else None),
               "targets": targets,
               "data": {name: rounded(v) for name, v in
                        dataset_traces(env, data, task_ids, tasks).items()},

@@ -58,10 +58,12 @@ class Episode(NamedTuple):
     # (empty bank, no prompt, or Prompt-DT's own last steps).
     prompt_ids: jax.Array         # [T] int32
     prompt_starts: jax.Array      # [T] int32
+    # G* the return token was computed from at each step [T]; None with histogram tokens.
+    target_returns: Optional[jax.Array] = None
 
     def shown(self) -> ShownEpisode:
         return ShownEpisode(jnp.concatenate([self.observations[:1], self.next_observations]),
-                            self.frames, self.rewards)
+                            self.frames, self.rewards, self.target_returns)
 
 
 class Evaluator(NamedTuple):
@@ -94,7 +96,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         state = env.reset(k_reset, task)
         bufs = dict(obs=jnp.zeros((T + 1, env.obs_dim)), act=jnp.zeros((T, env.act_dim)),
                     rew=jnp.zeros(T), rtg=jnp.zeros((T,) + return_shape(dt_cfg)),
-                    z=jnp.zeros((T, latent)), prompt_ids=jnp.full(T, -1, jnp.int32),
+                    z=jnp.zeros((T, latent)), g_star=jnp.zeros(T),
+                    prompt_ids=jnp.full(T, -1, jnp.int32),
                     prompt_starts=jnp.full(T, -1, jnp.int32),
                     frames=jnp.zeros((T + 1,) + env.frame(state).shape).at[0].set(
                         env.frame(state)))
@@ -114,6 +117,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             else:
                 z_t = jnp.zeros(latent)
             z = bufs["z"].at[t].set(z_t)
+            g_star = bufs["g_star"]
             if histogram:
                 # The reference's future-reward histogram at t (few-shot), or, with no
                 # reference (aligned zero-shot), the histogram of the rewards so far.
@@ -121,7 +125,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
                                 past_reward_histogram(bufs["rew"], t, params.reward_edges))
             else:
                 # R̂_t = G* - sum_{i<t} r_i (Alg. 4 line 8), scaled as in training.
-                r_t = (target_return_at(params, z, t, at_least_mean) - achieved) / scale
+                g_star = g_star.at[t].set(target_return_at(params, z, t, at_least_mean))
+                r_t = (g_star[t] - achieved) / scale
             rtg = bufs["rtg"].at[t].set(r_t)
             norm_obs = (obs[:T] - params.obs_mean) / params.obs_std
             main = step_window(rtg, norm_obs, bufs["act"] / high, t, K, z)
@@ -145,6 +150,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             next_state = env.step(state, action)
             bufs = dict(obs=obs.at[t + 1].set(next_state.obs), act=bufs["act"].at[t].set(action),
                         rew=bufs["rew"].at[t].set(next_state.reward), rtg=rtg, z=z,
+                        g_star=g_star,
                         prompt_ids=bufs["prompt_ids"].at[t].set(prompt_id),
                         prompt_starts=bufs["prompt_starts"].at[t].set(prompt_start),
                         frames=bufs["frames"].at[t + 1].set(env.frame(next_state)))
@@ -157,7 +163,8 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
             step_keys = step_keys[jnp.zeros(T, jnp.int32)]
         (_, bufs, _), _ = jax.lax.scan(step, (state, bufs, 0.0), (jnp.arange(T), step_keys))
         return Episode(bufs["obs"][:T], bufs["act"], bufs["rew"], bufs["obs"][1:], bufs["z"],
-                       bufs["frames"], bufs["prompt_ids"], bufs["prompt_starts"])
+                       bufs["frames"], bufs["prompt_ids"], bufs["prompt_starts"],
+                       None if histogram else bufs["g_star"])
 
     def prompt_trajectory(bank: DemoBank, key) -> jax.Array:
         """Index of the stored trajectory a prompt comes from: uniform over the bank's
