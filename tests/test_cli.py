@@ -290,6 +290,8 @@ def _one_error_line(capsys, argv, match):
     (["--env", "point_robot", "--set", "meta_dt.seq_len=0"], "meta_dt.seq_len (K)"),
     (["--env", "point_robot", "--set", "eval.prompt_draw=once"],
      "eval.prompt_draw must be one of per_step, per_episode"),
+    (["--env", "point_robot", "--set", "eval.prompt_error_span=suffix"],
+     "eval.prompt_error_span must be one of window, to_episode_end"),
 ])
 def test_bad_input_one_clear_line(capsys, tmp_path, argv, match):
     out = tmp_path / "out"

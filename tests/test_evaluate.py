@@ -161,6 +161,31 @@ def test_prompt_drawn_at_every_step_or_held_for_the_episode(setup):
                                rtol=1e-6)
 
 
+def test_few_shot_window_scores_over_the_window_or_to_the_episode_end(setup):
+    """eval.prompt_error_span: a finished episode joins D_demo with its windows scored by the
+    world-model error of their k steps (Eq. 4) or from their start to the episode's end (the
+    original's evaluation), whose argmax is then the first window."""
+    from metadt_jax.algos.meta_dt.prompt import (error_sums_to_episode_end, trajectory_errors,
+                                                 window_error_sums)
+    env, wm, dt, params, ev = setup
+    task = {"goal": jnp.array([0.4, -0.2])}
+    ep = jax.jit(ev.run_episode)(params, task, jax.random.key(20), ev.empty_bank(1))
+    errors = trajectory_errors(wm, params.world_model, WM, ep.observations, ep.actions,
+                               ep.rewards, ep.next_observations)
+    to_end = make_evaluator(env, WM, DT,
+                            dataclasses.replace(EV, prompt_error_span="to_episode_end"), dt, wm)
+    for evaluator, by_hand in ((ev, window_error_sums(errors, DT.prompt_len)),
+                               (to_end, error_sums_to_episode_end(errors, DT.prompt_len))):
+        bank = evaluator.add_to_bank(params, evaluator.empty_bank(2), ep)
+        assert int(bank.count) == 1
+        np.testing.assert_allclose(bank.window_sums[0], by_hand, rtol=1e-5)
+        np.testing.assert_allclose(bank.window_sums[1], 0.0)
+    assert int(window_error_sums(errors, DT.prompt_len).argmax()) != 0
+    bank = to_end.add_to_bank(params, to_end.empty_bank(1), ep)
+    starts = jax.jit(to_end.run_episode)(params, task, jax.random.key(21), bank).prompt_starts
+    assert (np.asarray(starts) == 0).all()
+
+
 def test_target_return_at_nearest_training_task_by_hand(setup):
     """G* per step: the best return of the training task whose mean z is nearest the mean
     of the agent's z_1..z_t; z_0 alone at t = 0; one G* without task latents."""

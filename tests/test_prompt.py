@@ -2,7 +2,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from metadt_jax.algos.meta_dt.prompt import (select_complementary_prompt, select_prompt_start,
+from metadt_jax.algos.meta_dt.prompt import (error_sums_to_episode_end,
+                                             select_complementary_prompt, select_prompt_start,
                                              window_error_sums)
 
 
@@ -11,6 +12,13 @@ def test_window_sums_by_hand():
     np.testing.assert_allclose(window_error_sums(e, 2), [1.0, 3.0, 5.0, 2.5])
     np.testing.assert_allclose(window_error_sums(e, 3), [4.0, 5.0, 5.5])
     np.testing.assert_allclose(window_error_sums(e, 1), e)
+
+
+def test_error_sums_to_episode_end_by_hand():
+    """The original's test-time score of the window starting at j: errors j..T-1."""
+    e = jnp.array([1.0, 0.0, 3.0, 2.0, 0.5])
+    np.testing.assert_allclose(error_sums_to_episode_end(e, 2), [6.5, 5.5, 5.5, 2.5])
+    np.testing.assert_allclose(error_sums_to_episode_end(e, 5), [6.5])
 
 
 def test_complementary_window_is_argmax():

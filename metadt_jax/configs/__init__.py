@@ -17,9 +17,9 @@ from metadt_jax.configs.algorithms import ALGORITHMS, Algorithm, own_stage_class
 from metadt_jax.configs.presets import (ORIGINAL_MEDIUM_STEPS, PRESETS, env_presets,
                                         preset_stage_fields)
 from metadt_jax.configs.stages import (CHOICES, DATASETS, HASH_OMITS_DEFAULT,
-                                       LATENT_TARGET_RETURNS, MODES, ROLLOUT_ACTIONS, DatasetConfig, EvalConfig, MetaDTConfig,
-                                       SACConfig, SplitConfig, WorldModelConfig,
-                                       checkpoint_layout)
+                                       LATENT_TARGET_RETURNS, MODES, ROLLOUT_ACTIONS,
+                                       DatasetConfig, EvalConfig, MetaDTConfig, SACConfig,
+                                       SplitConfig, WorldModelConfig, checkpoint_layout)
 from metadt_jax.core.checks import (as_field_value, check, check_choice, check_field_types,
                                     check_positive, check_positive_ints)
 from metadt_jax.core.errors import ConfigError
@@ -259,6 +259,7 @@ def validate(cfg: RunConfig) -> None:
     check(m.histogram_bins >= 2, "meta_dt.histogram_bins", "an integer >= 2", m.histogram_bins)
     check_choice("eval.target_return", e.target_return, CHOICES["target_return"])
     check_choice("eval.prompt_draw", e.prompt_draw, CHOICES["prompt_draw"])
+    check_choice("eval.prompt_error_span", e.prompt_error_span, CHOICES["prompt_error_span"])
     check(e.target_return not in LATENT_TARGET_RETURNS or m.use_context, "eval.target_return",
           "train_task_best_mean or train_task_best_max without the context encoder "
           f"({' and '.join(LATENT_TARGET_RETURNS)} read z)", e.target_return)

@@ -137,6 +137,10 @@ class EvalConfig:
     # at its first step, and held to its end ("per_episode": the original, which draws one
     # window before each test episode, train_meta_dt.py:411-423).
     prompt_draw: str = "per_step"
+    # What scores a few-shot prompt window of the agent's episode: its k steps' world-model
+    # error ("window", Eq. 4, as in training) or the error from its start to the episode's end
+    # ("to_episode_end": the original's evaluation, train_meta_dt.py:418-419).
+    prompt_error_span: str = "window"
     # G*, from training tasks only: the mean (or max) over them of each one's best offline
     # return, or, per step, the best return of the training task whose mean z is nearest the
     # mean of the agent's own z so far ("nearest_train_task_best"; needs the world model), or
@@ -170,6 +174,7 @@ CHOICES = {
                       "max_mean_nearest_train_task_best"),
     "zero_shot_model": ("prompted", "prompt_free"),
     "prompt_draw": ("per_step", "per_episode"),
+    "prompt_error_span": ("window", "to_episode_end"),
 }
 
 

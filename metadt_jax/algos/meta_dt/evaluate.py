@@ -72,6 +72,7 @@ class Evaluator(NamedTuple):
     run_episode: Callable    # (params, task, key, bank) -> Episode
     empty_bank: Callable     # (n) -> DemoBank with room for n episodes
     demo_bank: Callable      # (params, observations, actions, rewards) -> DemoBank
+    add_to_bank: Callable    # (params, bank, episode) -> DemoBank with the episode stored
 
 
 def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
@@ -194,7 +195,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
         if dt_cfg.use_prompt and dt_cfg.prompt_selection != "random":
             sums = prompt_window_sums(world_model, params.world_model, wm_cfg, dt_cfg,
                                       ep.observations, ep.actions, ep.rewards,
-                                      ep.next_observations)
+                                      ep.next_observations, eval_cfg.prompt_error_span)
         else:
             sums = jnp.zeros(T - k + 1)
         i = bank.count
@@ -249,7 +250,7 @@ def make_evaluator(env: Env, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig,
 
         return Evaluation(*jax.vmap(per_task)(tasks, jax.random.split(key, n_tasks)))
 
-    return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank)
+    return Evaluator(zero_shot, few_shot, run_episode, empty_bank, demo_bank, add_to_bank)
 
 
 def target_return_at(params: PolicyParams, z: jax.Array, t,

@@ -26,6 +26,15 @@ def window_error_sums(errors: jax.Array, k: int) -> jax.Array:
     return csum[..., k:] - csum[..., :-k]
 
 
+def error_sums_to_episode_end(errors: jax.Array, k: int) -> jax.Array:
+    """errors [..., T] -> [..., T - k + 1], entry j: the sum over t = j..T-1, the score the
+    original's evaluation gives the window starting at j (it sums errors[j : j + max_ep_len],
+    train_meta_dt.py:418-419), which favours early windows. Same k check as
+    `window_error_sums`."""
+    n = window_error_sums(errors, k).shape[-1]
+    return jnp.flip(jnp.cumsum(jnp.flip(errors, -1), -1), -1)[..., :n]
+
+
 def select_complementary_prompt(window_sums: jax.Array) -> jax.Array:
     """Start j of the window with the largest world-model error (paper Eq. 4): argmax.
     Raises ValueError on an empty last axis (no window)."""
@@ -61,7 +70,10 @@ def trajectory_errors(wm: WorldModel, wm_params, wm_cfg: WorldModelConfig, obs, 
 
 
 def prompt_window_sums(wm, wm_params, wm_cfg: WorldModelConfig, dt_cfg: MetaDTConfig, obs,
-                       actions, rewards, next_obs) -> jax.Array:
-    """Window error sums of one trajectory: [T - k + 1]."""
+                       actions, rewards, next_obs, span: str = "window") -> jax.Array:
+    """Error score of every prompt window of one trajectory: [T - k + 1], summed over the k
+    steps the window holds (span "window", Eq. 4) or from its start to the episode's end
+    ("to_episode_end", the original's evaluation)."""
     errors = trajectory_errors(wm, wm_params, wm_cfg, obs, actions, rewards, next_obs)
-    return window_error_sums(errors, dt_cfg.prompt_len)
+    sums = error_sums_to_episode_end if span == "to_episode_end" else window_error_sums
+    return sums(errors, dt_cfg.prompt_len)
