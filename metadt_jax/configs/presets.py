@@ -93,9 +93,10 @@ _SMOKE_LEARNERS = {
 # FIFO buffer and one env, ours the full buffer and 50 envs per task in lock step, so a step
 # count does not name the same policy; measured on Cheetah-Vel (README, deviations): our 60k
 # checkpoints score 0.70 on the random-to-expert scale of our runs (the 1/3-1/2 rule: 0.43),
-# and one seed of Meta-DT trained on them came within 9 of the paper's figure. `datasets-only` reports the
-# normalised score the rule gives on every env; `--set data.medium_checkpoint_steps=[]` is the
-# paper's rule, and a new rule re-rolls the datasets from the kept SAC checkpoints.
+# and one seed of Meta-DT trained on them came within 9 of the paper's figure.
+# `datasets-only` reports the normalised score the rule gives on every env;
+# `--set data.medium_checkpoint_steps=[]` is the paper's rule, and a new rule re-rolls the
+# datasets from the kept SAC checkpoints.
 ORIGINAL_MEDIUM_STEPS = {
     "cheetah_vel": (60000,),                          # :95, every task
     # :97, by direction (our tasks alternate +1, -1 as the original's do). That line loads the

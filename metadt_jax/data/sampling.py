@@ -110,9 +110,9 @@ def state_normalizer(train_observations: np.ndarray) -> Normalizer:
 def target_return(train_rewards: np.ndarray, statistic: str) -> float:
     """G* from training tasks only ([task, episode, time] rewards): the mean (or max) over
     training tasks of each task's best offline return (the mean also stands for the per-step
-    rules that read z where one number is reported, and bounds "max_mean_nearest_..." from
-    below). The original used the test
-    task's best return, which leaks test-task knowledge."""
+    rules that read z where one number is reported, and is the floor of
+    "max_mean_nearest_train_task_best"). The original used the test task's best return, which
+    leaks test-task knowledge."""
     best = task_best_returns(train_rewards)
     return float(best.max() if statistic == "train_task_best_max" else best.mean())
 

@@ -14,13 +14,20 @@ from metadt_jax.data.sampling import all_contexts
 from metadt_jax.models.world_model import WorldModel, prediction_error
 
 
-def window_error_sums(errors: jax.Array, k: int) -> jax.Array:
-    """errors [..., T] -> sums over every k-step window [..., T - k + 1] (entry j: t = j..j+k-1).
-    Raises ValueError unless k is an integer in [1, T]."""
+def window_count(errors: jax.Array, k: int) -> int:
+    """Number of k-step windows of errors [..., T]: T - k + 1. Raises ValueError unless k is
+    an integer in [1, T]."""
     T = jnp.shape(errors)[-1] if jnp.ndim(errors) else 0
     if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= T:
         raise ValueError(f"k (the prompt length) must be an integer in [1, {T}], the length of "
                          f"`errors` (shape {jnp.shape(errors)}); got {k!r}")
+    return T - k + 1
+
+
+def window_error_sums(errors: jax.Array, k: int) -> jax.Array:
+    """errors [..., T] -> sums over every k-step window [..., T - k + 1] (entry j: t = j..j+k-1).
+    Raises ValueError unless k is an integer in [1, T]."""
+    window_count(errors, k)
     csum = jnp.cumsum(errors, -1)
     csum = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum], -1)
     return csum[..., k:] - csum[..., :-k]
@@ -31,8 +38,12 @@ def error_sums_to_episode_end(errors: jax.Array, k: int) -> jax.Array:
     original's evaluation gives the window starting at j (it sums errors[j : j + max_ep_len],
     train_meta_dt.py:418-419), which favours early windows. Same k check as
     `window_error_sums`."""
-    n = window_error_sums(errors, k).shape[-1]
+    n = window_count(errors, k)
     return jnp.flip(jnp.cumsum(jnp.flip(errors, -1), -1), -1)[..., :n]
+
+
+# eval.prompt_error_span -> (errors [..., T], k) -> score of every window [..., T - k + 1].
+WINDOW_SCORES = {"window": window_error_sums, "to_episode_end": error_sums_to_episode_end}
 
 
 def select_complementary_prompt(window_sums: jax.Array) -> jax.Array:
@@ -75,5 +86,4 @@ def prompt_window_sums(wm, wm_params, wm_cfg: WorldModelConfig, dt_cfg: MetaDTCo
     steps the window holds (span "window", Eq. 4) or from its start to the episode's end
     ("to_episode_end", the original's evaluation)."""
     errors = trajectory_errors(wm, wm_params, wm_cfg, obs, actions, rewards, next_obs)
-    sums = error_sums_to_episode_end if span == "to_episode_end" else window_error_sums
-    return sums(errors, dt_cfg.prompt_len)
+    return WINDOW_SCORES[span](errors, dt_cfg.prompt_len)
