@@ -189,6 +189,29 @@ def test_cheetah_vel_paper_preset_takes_the_originals_prompt_windows():
     assert rule(c) == ("argmax", 0)
 
 
+def test_cheetah_vel_paper_preset_reads_g_star_from_z_where_the_model_infers_z():
+    """Cheetah-Vel's paper preset takes G* per step from z (measured better both modes) for
+    Meta-DT and the ablations that keep z, so Table 5's gaps hold no G* effect; the variants
+    without z, the other envs and the defaults keep the mean; the mean stays one --set away
+    and evaluation settings leave the trained models' hashes alone."""
+    from metadt_jax.cache import transformer_hash
+
+    rule = lambda env, preset="paper", **kw: resolve(env, preset, **kw).eval.target_return
+    for algo in ("meta_dt", "wo_com", "wo_prompt"):
+        assert rule("cheetah_vel", algo=algo) == "max_mean_nearest_train_task_best", algo
+    for algo in ("wo_context", "dt", "prompt_dt", "generalized_dt"):
+        assert rule("cheetah_vel", algo=algo) == "train_task_best_mean", algo
+    for env in ("point_robot", "cheetah_dir", "ant_dir", "hopper_param", "walker_param",
+                "reach"):
+        assert rule(env) == "train_task_best_mean", env
+    assert rule("cheetah_vel", "default") == rule("cheetah_vel", "smoke") == "train_task_best_mean"
+    mean = resolve("cheetah_vel", "paper",
+                   overrides={"eval": {"target_return": "train_task_best_mean"}})
+    assert mean.eval.target_return == "train_task_best_mean"
+    paper = resolve("cheetah_vel", "paper")
+    assert transformer_hash("wm", mean) == transformer_hash("wm", paper)
+
+
 def test_stage_hash_changes_with_config():
     a, b = resolve("point_robot", "smoke"), resolve("point_robot", "default")
     assert stage_hash(a.sac) != stage_hash(b.sac)

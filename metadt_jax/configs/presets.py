@@ -130,11 +130,14 @@ ORIGINAL_MEDIUM_STEPS["ant_dir_ood"] = ORIGINAL_MEDIUM_STEPS["ant_dir"]
 
 def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
                     other_dt_steps: int, medium_steps: Tuple[int, ...],
-                    prompt_rule: Dict[str, Any]) -> Dict[str, Dict[str, dict]]:
+                    measured: Dict[str, Dict[str, Any]]) -> Dict[str, Dict[str, dict]]:
     """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
-    and Mixed), the original's Medium checkpoints and `prompt_rule` (meta_dt fields: how prompt
-    windows are chosen); default = a few CPU minutes (weak data, for trying the pipeline; the
-    paper's Medium rule); smoke = seconds plus MJX compile time."""
+    and Mixed), the original's Medium checkpoints and the env's `measured` choices (stage or
+    "stage@qualifier" -> fields: how prompt windows are chosen, G*); default = a few CPU
+    minutes (weak data, for trying the pipeline; the paper's Medium rule); smoke = seconds plus
+    MJX compile time."""
+    measured = dict(measured)
+    prompt_rule = measured.pop("meta_dt", {})
     other_data = dict(lr=other_lr, steps=other_dt_steps)
     return {
         "paper": {
@@ -154,6 +157,7 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
                             compute_dtype="bfloat16", **prompt_rule),
             "meta_dt@expert": other_data,
             "meta_dt@mixed": other_data,
+            **measured,
         },
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
@@ -180,7 +184,15 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
 # cheetah_vel_prompt_rule_h200): few-shot -135.67 +- 8.87 against argmax's -159.86 +- 6.47,
 # zero-shot -136.93 +- 4.79 against -133.57 +- 2.08. Envs not measured keep Eq. 4.
 ORIGINAL_PROMPT_RULE = dict(prompt_selection="proportional", prompt_min_start=4)
-_PAPER_PROMPT_RULES = {"cheetah_vel": ORIGINAL_PROMPT_RULE}
+# G* per step for the algorithms that infer z (Meta-DT and the ablations that keep its
+# context, so that Table 5's gaps hold no G* effect): the larger of the training tasks' mean
+# best return and the best return of the training task nearest in z. Measured on Cheetah-Vel,
+# Medium, 5 seeds, the same models (experiments/results/cheetah_vel_full_table_h200): zero-shot
+# -136.49 +- 3.60 against the mean's -159.18 +- 9.95, few-shot -145.20 +- 9.36 against
+# -168.10 +- 11.43 (paired +22.7 +- 9.7 and +22.9 +- 12.0). Envs not measured keep the mean.
+LATENT_G_STAR = {f"eval@{algo}": dict(target_return="max_mean_nearest_train_task_best")
+                 for algo in ("meta_dt", "wo_com", "wo_prompt")}
+_PAPER_MEASURED = {"cheetah_vel": {"meta_dt": ORIGINAL_PROMPT_RULE, **LATENT_G_STAR}}
 
 # (SAC warm-up steps, Meta-DT learning rate and steps on Medium, the same on Expert and
 # Mixed): paper Tables 4 and 6.
@@ -191,7 +203,7 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
                     "hopper_param": (10000, 5e-5, 100000, 5e-5, 100000),
                     "walker_param": (2000, 5e-5, 100000, 5e-5, 100000)}.items():
     _ENV_PRESETS[_env] = _mujoco_presets(*_args, ORIGINAL_MEDIUM_STEPS[_env],
-                                         _PAPER_PROMPT_RULES.get(_env, {}))
+                                         _PAPER_MEASURED.get(_env, {}))
 
 
 def _metaworld_presets(lr: float, medium_steps: Tuple[int, ...]) -> Dict[str, Dict[str, dict]]:
