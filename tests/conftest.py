@@ -5,7 +5,8 @@ Many test files build the same small programs (the Point-Robot smoke SAC, world 
 transformer, the MJX envs' steps) in separate processes; each compiles once per session
 instead of once per file, the small programs too. Set here, before any test module imports
 jax, since JAX reads the variable when it is imported. A folder you set yourself is kept;
-the session's own folder is removed when the session ends."""
+the session's own folder is removed when the session ends. The session's XLA_FLAGS are set
+here too, for the same reason (below)."""
 import os
 import shutil
 import tempfile
@@ -25,6 +26,16 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
 # ones each run rebuilds (optimizer steps, data moves, metrics) add up over the suite's
 # processes.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+# The entry points add their GPU scheduling flag to XLA_FLAGS (`use_concurrent_gpu_schedule`),
+# and XLA_FLAGS are part of a compiled program's cache key: once a test had called an entry
+# point in its worker, every CLI process it started later inherited other flags than the
+# session's first ones and compiled all its programs again. Set for the whole session here,
+# every process of it has the same flags. (Imported after the variables above: importing jax
+# reads them.)
+from metadt_jax.pipeline import use_concurrent_gpu_schedule  # noqa: E402
+
+use_concurrent_gpu_schedule()
 
 
 def pytest_sessionfinish(session):
