@@ -244,19 +244,20 @@ def bench_eval(n_seeds: int) -> list:
     return rows
 
 
-def bench_data(name: str, preset: str = "paper", profile_dir=None) -> list:
+def bench_data(name: str, preset: str = "paper", profile_dir=None, overrides=None) -> list:
     """The data stage of env `name` in parts (module docstring). Scoring rolls out the actors
     of one SAC round in place of all of SAC's checkpoints: a rollout's time does not depend on
     the weights, so the parts cost what they cost after the full SAC without training it.
     With `profile_dir`, one more SAC call runs under the profiler (the SAC row's `profile`,
-    per gradient update)."""
+    per gradient update). `overrides` (stage -> fields, as --set gives them) change the
+    preset's config."""
     import envs
     from metadt_jax.collect import build_datasets as data_stage
     from metadt_jax.collect.sac import make_sac
     from metadt_jax.configs import resolve
     from metadt_jax.configs.stages import checkpoint_layout
     from metadt_jax.data.dataset import save_dataset
-    cfg = resolve(name, preset)
+    cfg = resolve(name, preset, overrides=overrides)
     env = envs.make(name)
     split = env.task_split()
     tasks = jax.tree.map(jnp.asarray, split.tasks)
@@ -334,18 +335,20 @@ def _sac_env_steps(env, tasks, n_envs: int, n_iterations: int):
     return program, keys, tasks
 
 
-def bench_pipeline(env: str, n_seeds: int) -> list:
+def bench_pipeline(env: str, n_seeds: int, overrides=None) -> list:
     """Meta-DT's whole pipeline on `env` (--preset paper) as a sweep of both modes runs it: on
     a fresh cache (datasets, models, persistent XLA programs), the first mode's run trains
     every stage and compiles the second's evaluation ahead; the second loads the models and
-    evaluates. A row per mode (wall-clock, stage seconds, test return) and one with the total."""
+    evaluates. A row per mode (wall-clock, stage seconds, test return) and one with the total;
+    `overrides` as in `bench_data`."""
     from metadt_jax.configs import MODES, resolve
     from metadt_jax.pipeline import compilation_cache_of, run
     rows = []
     with tempfile.TemporaryDirectory() as tmp, compilation_cache_of(f"{tmp}/cache"):
         start = time.perf_counter()
         for i, mode in enumerate(MODES):
-            cfg = resolve(env, "paper", algo="meta_dt", mode=mode, num_seeds=n_seeds)
+            cfg = resolve(env, "paper", algo="meta_dt", mode=mode, num_seeds=n_seeds,
+                          overrides=overrides)
             t0 = time.perf_counter()
             results = run(cfg, f"{tmp}/{mode}", cache=f"{tmp}/cache", progress=False,
                           later_modes=MODES[i + 1:])
@@ -410,18 +413,30 @@ def main(argv=None) -> int:
                    help="also trace each train program and SAC's update with jax.profiler "
                         "into DIR and report their device kernels per step (use a few "
                         "--steps: each traced step is kept)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE",
+                   help="override one config value of the data and pipeline benches, e.g. "
+                        "--set sac.update_unroll=5 (repeatable); each row records them")
     p.add_argument("--out", default=None, type=appendable_file,
                    help="also append the JSON lines to this file")
     args = p.parse_args(argv)
     what = set(args.what)
     rows = []
+    from experiments.run import UsageError, error_exit, parse_overrides
+    from metadt_jax.configs import resolve
+    from metadt_jax.core.errors import MetaDTError
+    try:   # a bad --set is one error line before any bench runs
+        overrides = parse_overrides(args.set)
+        for name in [*(args.envs if "data" in what else ()), *filter(None, [args.pipeline])]:
+            resolve(name, "paper", overrides=overrides)
+    except (UsageError, ValueError, MetaDTError) as err:
+        return error_exit(err)
     # Timed as the entry points run (XLA_FLAGS choosing a scheduling mode override it).
     use_concurrent_gpu_schedule()
 
     def emit(new_rows):
         for row in new_rows:
             row.update(device=_device(), peak_memory_mb=_peak_memory_mb(),
-                       xla_flags=os.environ.get("XLA_FLAGS", ""))
+                       xla_flags=os.environ.get("XLA_FLAGS", ""), overrides=args.set)
             line = json.dumps(row)
             print(line, flush=True)
             if args.out:
@@ -436,13 +451,13 @@ def main(argv=None) -> int:
                 emit([bench_env(name, batch, 50, 3)])
     if "data" in what:
         for name in args.envs:
-            emit(bench_data(name, profile_dir=args.profile))
+            emit(bench_data(name, profile_dir=args.profile, overrides=overrides))
     if "train" in what:
         emit(bench_train(args.seeds, args.steps, args.dtypes, args.profile))
     if "eval" in what:
         emit(bench_eval(args.seeds))
     if args.pipeline:
-        emit(bench_pipeline(args.pipeline, args.seeds))
+        emit(bench_pipeline(args.pipeline, args.seeds, overrides))
     print("\n| bench | what | figure | device |\n|---|---|---|---|")
     for r in rows:
         print(summary_line(r))

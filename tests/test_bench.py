@@ -1,10 +1,11 @@
 """experiments.bench's data-stage breakdown on a tiny config (the figures themselves come from
 the device machine; here: every part is timed and SAC's projection adds up)."""
-from experiments.bench import bench_data, summary_line
+from experiments.bench import bench_data, main, summary_line
 
 
 def test_data_stage_parts_are_timed():
-    rows = bench_data("point_robot", "smoke")
+    # With an override as --set gives it (the same updates, unrolled by 2 in the loop).
+    rows = bench_data("point_robot", "smoke", overrides={"sac": {"update_unroll": 2}})
     assert [r["part"] for r in rows] == ["sac", "sac_env_steps", "scoring", "rollouts", "writes"]
     sac = rows[0]
     # Smoke SAC: save_every 40 env steps of one env per task, one update per env step.
@@ -20,6 +21,16 @@ def test_data_stage_parts_are_timed():
     lines = [summary_line(dict(r, device="cpu")) for r in rows]
     assert lines[0].startswith("| data | point_robot sac | ") and "projected" in lines[0]
     assert "ms per step of 50 envs" in lines[1] and lines[2].endswith(" s | cpu |")
+
+
+def test_a_bad_set_is_one_error_line_before_any_bench(capsys):
+    for argv, match in ((["--set", "sac.update_unroll=0"],
+                         "sac.update_unroll must be an integer >= 1; got 0"),
+                        (["--set", "sac.unroll=2"], "unknown sac field(s) ['unroll']"),
+                        (["--set", "unroll"], "--set takes STAGE.FIELD=VALUE; got 'unroll'")):
+        assert main(["--what", "data", "--envs", "cheetah_vel", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
 
 
 def test_pipeline_rows_read_as_summary_lines():

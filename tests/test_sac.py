@@ -15,7 +15,7 @@ from metadt_jax.collect.rollout import random_policy, rollout_episodes
 from metadt_jax.collect.sac import (Actor, Buffer, TwinCritic, make_policy, make_sac,
                                     make_sac_agent, sample_action, stack_twin_critic,
                                     twin_q_values)
-from metadt_jax.configs import SACConfig, resolve
+from metadt_jax.configs import SACConfig, resolve, stage_hash
 from metadt_jax.configs.stages import checkpoint_layout
 from metadt_jax.core.errors import ConfigError, DatasetError, NonFiniteError
 from metadt_jax.core.resumable import LoopOptions
@@ -264,6 +264,27 @@ def test_checkpoints_inside_episode_rounds_match_round_checkpoints():
     # The fine checkpoints inside a round differ from each other (updates between them).
     assert not np.allclose(fine[:, 4], fine[:, 5])
     np.testing.assert_allclose(out[10][2], out[40][2], rtol=1e-5)   # [task, 4 episodes]
+
+
+def test_unrolled_updates_are_the_same_updates():
+    """sac.update_unroll runs the same 3 updates per env step in fewer loop iterations (2, so
+    one iteration holds the third alone): the same checkpoints and episode returns, and the
+    config's hash moves only off its default."""
+    env = envs.make("point_robot")
+    tasks = env.sample_tasks(jax.random.key(0), 2)
+    out = []
+    for unroll in (1, 2):
+        cfg = SACConfig(total_steps=80, warmup_steps=20, save_every=40, hidden=16,
+                        batch_size=16, envs_per_task=2, updates_per_iteration=3,
+                        update_unroll=unroll)
+        init, run_segments = make_sac(env, cfg)
+        carry = jax.vmap(init)(jax.random.split(jax.random.key(1), 2), tasks)
+        out.append(jax.jit(jax.vmap(run_segments, in_axes=(0, None)), static_argnums=1)(
+            carry, 2))
+    for a, b in zip(jax.tree.leaves(out[0][1:]), jax.tree.leaves(out[1][1:])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert stage_hash(SACConfig(update_unroll=1)) == stage_hash(SACConfig())
+    assert stage_hash(SACConfig(update_unroll=2)) != stage_hash(SACConfig())
 
 
 def test_checkpoint_interval_must_fit_the_rounds():

@@ -226,7 +226,7 @@ def make_sac(env: Env, cfg: SACConfig):
                 ids = jax.random.randint(keys[0], (cfg.batch_size,), 0, step)
                 return update(agent, jax.tree.map(lambda x: x[ids], buffer), keys[1]), None
             keys = jax.random.split(k_batch, (n_updates, 2))
-            return jax.lax.scan(one, agent, keys)[0]
+            return jax.lax.scan(one, agent, keys, unroll=cfg.update_unroll)[0]
 
         agent = jax.lax.cond(step > cfg.warmup_steps, updates, lambda a: a, agent)
         return (Carry(agent, buffer, task, step, key), next_states), next_states.reward

@@ -173,6 +173,7 @@ def validate(cfg: RunConfig) -> None:
                         ("sac.hidden", s.hidden), ("sac.batch_size", s.batch_size),
                         ("sac.envs_per_task", s.envs_per_task),
                         ("sac.updates_per_iteration", s.updates_per_iteration),
+                        ("sac.update_unroll", s.update_unroll),
                         ("sac.score_episodes", s.score_episodes),
                         ("sac.random_episodes", s.random_episodes),
                         ("data.episodes_per_task", d.episodes_per_task),

@@ -5,6 +5,11 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple, Tuple
 
+# A field with this metadata key set is left out of `stage_hash` while it holds its default, so
+# that adding it (its default reproducing what the code did before) keeps the hashes, and so the
+# saved outputs, of every existing config.
+HASH_OMITS_DEFAULT = "hash_omits_default"
+
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
@@ -24,14 +29,12 @@ class SACConfig:
     alpha: float = 0.2             # fixed entropy coefficient
     score_episodes: int = 10       # episodes scoring each checkpoint
     random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
+    # Gradient updates per iteration of the compiled loop over one env step's updates
+    # (`lax.scan`'s unroll): the same updates in the same order, in fewer loop iterations.
+    update_unroll: int = dataclasses.field(default=1, metadata={HASH_OMITS_DEFAULT: True})
 
 
 ROLLOUT_ACTIONS = ("stochastic", "deterministic")
-
-# A field with this metadata key set is left out of `stage_hash` while it holds its default, so
-# that adding it (its default reproducing what the code did before) keeps the hashes, and so the
-# saved outputs, of every existing config.
-HASH_OMITS_DEFAULT = "hash_omits_default"
 
 
 @dataclasses.dataclass(frozen=True)
