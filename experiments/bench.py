@@ -426,6 +426,9 @@ def main(argv=None) -> int:
     from metadt_jax.core.errors import MetaDTError
     try:   # a bad --set is one error line before any bench runs
         overrides = parse_overrides(args.set)
+        if overrides and "data" not in what and not args.pipeline:
+            raise UsageError("--set applies to the data and pipeline benches (--what data, "
+                             f"--pipeline ENV); got --what {','.join(args.what)}")
         for name in [*(args.envs if "data" in what else ()), *filter(None, [args.pipeline])]:
             resolve(name, "paper", overrides=overrides)
     except (UsageError, ValueError, MetaDTError) as err:

@@ -27,7 +27,9 @@ def test_a_bad_set_is_one_error_line_before_any_bench(capsys):
     for argv, match in ((["--set", "sac.update_unroll=0"],
                          "sac.update_unroll must be an integer >= 1; got 0"),
                         (["--set", "sac.unroll=2"], "unknown sac field(s) ['unroll']"),
-                        (["--set", "unroll"], "--set takes STAGE.FIELD=VALUE; got 'unroll'")):
+                        (["--set", "unroll"], "--set takes STAGE.FIELD=VALUE; got 'unroll'"),
+                        (["--what", "train", "--set", "sac.update_unroll=2"],
+                         "--set applies to the data and pipeline benches")):
         assert main(["--what", "data", "--envs", "cheetah_vel", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
