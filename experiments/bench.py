@@ -429,7 +429,9 @@ def main(argv=None) -> int:
         if overrides and "data" not in what and not args.pipeline:
             raise UsageError("--set applies to the data and pipeline benches (--what data, "
                              f"--pipeline ENV); got --what {','.join(args.what)}")
-        for name in [*(args.envs if "data" in what else ()), *filter(None, [args.pipeline])]:
+        set_envs = (list(args.envs) if "data" in what else []) + (
+            [args.pipeline] if args.pipeline else [])
+        for name in set_envs:
             resolve(name, "paper", overrides=overrides)
     except (UsageError, ValueError, MetaDTError) as err:
         return error_exit(err)

@@ -133,32 +133,32 @@ def _mujoco_presets(sac_warmup: int, lr: float, dt_steps: int, other_lr: float,
                     measured: Dict[str, Dict[str, Any]]) -> Dict[str, Dict[str, dict]]:
     """MuJoCo envs: paper = Tables 4 and 6 (Meta-DT lr and steps for Medium, and for Expert
     and Mixed), the original's Medium checkpoints and the env's `measured` choices (stage or
-    "stage@qualifier" -> fields: how prompt windows are chosen, G*); default = a few CPU
-    minutes (weak data, for trying the pipeline; the paper's Medium rule); smoke = seconds plus
-    MJX compile time."""
-    measured = dict(measured)
-    prompt_rule = measured.pop("meta_dt", {})
+    "stage@qualifier" -> fields: how prompt windows are chosen, G*; each updates that key's
+    fields); default = a few CPU minutes (weak data, for trying the pipeline; the paper's
+    Medium rule); smoke = seconds plus MJX compile time."""
     other_data = dict(lr=other_lr, steps=other_dt_steps)
+    paper = {
+        # Table 4's steps and warm-up per task; 50 envs per task in lock step with 50
+        # updates after each step of them: one update per env step, as in the paper
+        # (README: SAC schedule; half of that left the Cheetah-Vel 2.75 m/s expert at
+        # -107.7 instead of -97.4). Checkpoints every 2k steps, not Table 4's 10k: in an
+        # H100 Cheetah-Vel run at 10k, the Medium range fell between checkpoints on many
+        # tasks (17 of 50 took the first checkpoint).
+        "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
+                    envs_per_task=50, updates_per_iteration=50),
+        "data": dict(medium_checkpoint_steps=medium_steps, **_MODE_ACTIONS),
+        "world_model": dict(steps=50000, valid_every=2500),
+        # Mixed precision (float32 parameters, softmax and residual stream): these runs are
+        # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
+        "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps,
+                        compute_dtype="bfloat16"),
+        "meta_dt@expert": other_data,
+        "meta_dt@mixed": other_data,
+    }
+    for key, fields in measured.items():
+        paper[key] = {**paper.get(key, {}), **fields}
     return {
-        "paper": {
-            # Table 4's steps and warm-up per task; 50 envs per task in lock step with 50
-            # updates after each step of them: one update per env step, as in the paper
-            # (README: SAC schedule; half of that left the Cheetah-Vel 2.75 m/s expert at
-            # -107.7 instead of -97.4). Checkpoints every 2k steps, not Table 4's 10k: in an
-            # H100 Cheetah-Vel run at 10k, the Medium range fell between checkpoints on many
-            # tasks (17 of 50 took the first checkpoint).
-            "sac": dict(total_steps=500000, warmup_steps=sac_warmup, save_every=2000,
-                        envs_per_task=50, updates_per_iteration=50),
-            "data": dict(medium_checkpoint_steps=medium_steps, **_MODE_ACTIONS),
-            "world_model": dict(steps=50000, valid_every=2500),
-            # Mixed precision (float32 parameters, softmax and residual stream): these runs are
-            # for the GPU, where it trains 1.2x (one seed) to 1.5x (five) faster than float32.
-            "meta_dt": dict(seq_len=20, prompt_len=5, lr=lr, steps=dt_steps,
-                            compute_dtype="bfloat16", **prompt_rule),
-            "meta_dt@expert": other_data,
-            "meta_dt@mixed": other_data,
-            **measured,
-        },
+        "paper": paper,
         "default": {
             "sac": dict(total_steps=4000, warmup_steps=1000, save_every=400, hidden=64,
                         batch_size=64, score_episodes=2, random_episodes=4),

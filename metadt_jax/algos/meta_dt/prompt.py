@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from metadt_jax.configs import MetaDTConfig, WorldModelConfig
-from metadt_jax.data.sampling import all_contexts
+from metadt_jax.data.sampling import all_contexts, return_to_go
 from metadt_jax.models.world_model import WorldModel, prediction_error
 
 
@@ -39,7 +39,7 @@ def error_sums_to_episode_end(errors: jax.Array, k: int) -> jax.Array:
     train_meta_dt.py:418-419), which favours early windows. Same k check as
     `window_error_sums`."""
     n = window_count(errors, k)
-    return jnp.flip(jnp.cumsum(jnp.flip(errors, -1), -1), -1)[..., :n]
+    return return_to_go(errors)[..., :n]   # the suffix sums, as of rewards
 
 
 # eval.prompt_error_span -> (errors [..., T], k) -> score of every window [..., T - k + 1].
