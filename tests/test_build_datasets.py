@@ -13,7 +13,7 @@ from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, load_
                                                medium_checkpoints, medium_rule_text,
                                                save_sac_record, save_sac_scores,
                                                select_dataset_policies, select_medium)
-from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.configs import MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.core.errors import ConfigError, DatasetError
 
 
@@ -48,7 +48,11 @@ def test_fixed_checkpoints_one_for_every_task_or_one_per_task():
     assert medium_rule_text(data) == "per-task checkpoints at 80-120 env steps"
 
 
-@pytest.mark.parametrize("env_name", sorted(ORIGINAL_MEDIUM_STEPS))
+# Cheetah-Vel's paper preset takes a measured normalised score instead (its own test below).
+ORIGINAL_STEP_ENVS = sorted(set(ORIGINAL_MEDIUM_STEPS) - {"cheetah_vel"})
+
+
+@pytest.mark.parametrize("env_name", ORIGINAL_STEP_ENVS)
 def test_the_paper_preset_picks_the_original_checkpoints(env_name):
     """Every env whose original code fixes its Medium checkpoints (get_datasets.py) takes them
     in the paper preset: the same step on every task, or each task id's own step."""
@@ -65,6 +69,40 @@ def test_the_paper_preset_picks_the_original_checkpoints(env_name):
     np.testing.assert_array_equal(picked[:, 0], np.arange(n_tasks))
     np.testing.assert_array_equal(picked[:, 1], want // cfg.sac.save_every - 1)
     np.testing.assert_array_equal(policies.expert["layer"]["kernel"][:, 1], n_ckpt - 1)
+
+
+def test_the_cheetah_vel_paper_preset_picks_per_task_the_checkpoint_nearest_its_score():
+    """Cheetah-Vel's Medium rule (MEASURED_MEDIUM_RULE): per task the checkpoint whose
+    normalised return is nearest 0.8, whatever its env step; the original's 60k on every task
+    and the paper's 1/3-1/2 rule are each a --set away and pick other checkpoints."""
+    cfg = resolve("cheetah_vel", "paper")
+    assert MEASURED_MEDIUM_RULE == dict(medium_checkpoint_steps=(), medium_low=0.8,
+                                        medium_high=0.8)
+    assert (cfg.data.medium_checkpoint_steps, cfg.data.medium_low,
+            cfg.data.medium_high) == ((), 0.8, 0.8)
+    assert medium_rule_text(cfg.data) == "the checkpoint whose normalised return is nearest 0.8"
+    n_tasks, n_ckpt = 50, cfg.sac.total_steps // cfg.sac.save_every
+    record = _record(n_tasks, n_ckpt)
+    # Hand-computed pick: R_random = -100 and R_expert = the last checkpoint's score.
+    scores = np.asarray(record.summary["checkpoint_scores"])
+    normalised = (scores + 100) / (scores[:, -1:] + 100)
+    want = np.abs(normalised - 0.8).argmin(1)
+    assert len(set(want.tolist())) > 1                     # the tasks pick different steps
+    policies = select_dataset_policies(record, cfg.sac, cfg.data)
+    np.testing.assert_array_equal(policies.medium["layer"]["kernel"][:, 1], want)
+    assert policies.summary["medium_checkpoint_step"] == ((want + 1) * 2000).tolist()
+    original = resolve("cheetah_vel", "paper",
+                       overrides={"data": {"medium_checkpoint_steps": [60000]}})
+    assert select_dataset_policies(record, cfg.sac, original.data).summary[
+        "medium_checkpoint_step"] == [60000] * n_tasks
+    text_rule = resolve("cheetah_vel", "paper", overrides={"data": {
+        "medium_low": 1 / 3, "medium_high": 1 / 2}})
+    assert medium_rule_text(text_rule.data) == ("the checkpoint whose normalised return is "
+                                                "nearest 0.417 within [0.333, 0.5]")
+    # The record's scores rise with the checkpoint, so the lower score is an earlier one.
+    text_steps = np.asarray(select_dataset_policies(record, cfg.sac, text_rule.data).summary[
+        "medium_checkpoint_step"])
+    assert np.all(text_steps < np.asarray(policies.summary["medium_checkpoint_step"]))
 
 
 def test_the_paper_preset_keeps_the_papers_rule_where_the_original_fixes_none():

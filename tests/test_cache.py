@@ -16,7 +16,9 @@ from metadt_jax.configs import ALGORITHMS, DATASETS, resolve
 # "env/preset", the data and SAC hashes, and per "dataset/seeds<n>" the world model's, each
 # Meta-DT-family algorithm's transformer, CORRO's three stages and CSRO's. Changed on purpose
 # since: the prompted models of cheetah_vel/paper (meta_dt, wo_com, wo_context), when that
-# preset took the original's prompt windows (configs/presets.py, ORIGINAL_PROMPT_RULE).
+# preset took the original's prompt windows (configs/presets.py, ORIGINAL_PROMPT_RULE), and
+# every cheetah_vel/paper hash below SAC's, when that preset's Medium rule became a normalised
+# score (MEASURED_MEDIUM_RULE).
 PINNED = json.load(open(os.path.join(os.path.dirname(__file__), "stage_hashes.json")))
 
 
@@ -62,10 +64,11 @@ def test_stage_hashes_of_the_paper_and_default_presets_are_the_pinned_ones():
 def test_the_medium_rule_is_part_of_the_data_hash_and_not_of_the_sac_hash():
     env = envs.make("cheetah_vel")
     cfg = resolve("cheetah_vel", "paper")
+    assert cfg.data.medium_checkpoint_steps == () and cfg.data.medium_low == 0.8
     rules = [cfg.data] + [dataclasses.replace(cfg.data, **change) for change in (
-        {"medium_checkpoint_steps": ()}, {"medium_checkpoint_steps": (62000,)},
+        {"medium_checkpoint_steps": (60000,)}, {"medium_checkpoint_steps": (62000,)},
         {"medium_checkpoint_steps": (60000,) * 49 + (62000,)},
-        {"medium_checkpoint_steps": (), "medium_low": 0.7, "medium_high": 0.7},
+        {"medium_low": 0.7, "medium_high": 0.7}, {"medium_low": 1 / 3, "medium_high": 1 / 2},
         {"episodes_per_task": 50})]
     assert len({data_stage_hash(env, cfg.sac, d) for d in rules}) == len(rules)
     assert len({sac_stage_hash(env, cfg.sac, d) for d in rules}) == 1

@@ -12,7 +12,7 @@ import pytest
 
 import envs
 from experiments.run import main
-from metadt_jax.configs import ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.configs import MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, resolve
 from metadt_jax.data.dataset import load_dataset
 from metadt_jax.cache import dataset_path, sac_record_path
 from metadt_jax.pipeline import (CONCURRENT_GPU_SCHEDULE, use_compilation_cache,
@@ -497,11 +497,15 @@ def test_help_and_dry_run(capsys):
     assert main(["--env", "point_robot", "--preset", "paper", "--dry-run"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["meta_dt"]["steps"] == 100000 and cfg["meta_dt"]["seq_len"] == 8
-    # Every MuJoCo env's Medium rule: the original's checkpoint steps (metadt_jax.configs).
+    # Every MuJoCo env's Medium rule: the original's checkpoint steps, or Cheetah-Vel's
+    # measured normalised score (metadt_jax.configs).
     for env in envs.MJX_ENVS:
         assert main(["--env", env, "--preset", "paper", "--dry-run"]) == 0
         data = json.loads(capsys.readouterr().out)["data"]
-        assert data["medium_checkpoint_steps"] == list(ORIGINAL_MEDIUM_STEPS[env]), env
+        rule = ({**MEASURED_MEDIUM_RULE, "medium_checkpoint_steps": []} if env == "cheetah_vel"
+                else dict(medium_checkpoint_steps=list(ORIGINAL_MEDIUM_STEPS[env]),
+                          medium_low=1 / 3, medium_high=1 / 2))
+        assert {k: data[k] for k in rule} == rule, env
 
 
 def test_test_task_data_never_reaches_training(tmp_path, smoke_run):

@@ -14,8 +14,8 @@ from typing import Any, Dict, Tuple
 from envs import ENVS
 from envs.registry import UnknownNameError
 from metadt_jax.configs.algorithms import ALGORITHMS, Algorithm, own_stage_classes
-from metadt_jax.configs.presets import (ORIGINAL_MEDIUM_STEPS, PRESETS, env_presets,
-                                        preset_stage_fields)
+from metadt_jax.configs.presets import (MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, PRESETS,
+                                        env_presets, preset_stage_fields)
 from metadt_jax.configs.stages import (CHOICES, DATASETS, HASH_OMITS_DEFAULT,
                                        LATENT_TARGET_RETURNS, MODES, ROLLOUT_ACTIONS,
                                        DatasetConfig, EvalConfig, MetaDTConfig, SACConfig,
@@ -278,7 +278,7 @@ def stage_hash(*parts: Any) -> str:
 
 
 __all__ = ["ALGORITHMS", "Algorithm", "CHOICES", "DATASETS", "HASH_OMITS_DEFAULT",
-           "LATENT_TARGET_RETURNS", "MODES",
+           "LATENT_TARGET_RETURNS", "MEASURED_MEDIUM_RULE", "MODES",
            "ORIGINAL_MEDIUM_STEPS", "PRESETS", "ROLLOUT_ACTIONS", "SHARED_STAGES",
            "DatasetConfig", "EvalConfig", "MetaDTConfig", "RunConfig", "SACConfig",
            "SplitConfig", "WorldModelConfig", "algo_names", "check_algo", "env_presets",

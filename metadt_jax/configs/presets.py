@@ -91,12 +91,11 @@ _SMOKE_LEARNERS = {
 # paper presets take these, not the paper's 1/3-1/2 rule: the paper's figures were made on
 # such data. Both SACs make one update per env step, but the original's keeps a 10k-transition
 # FIFO buffer and one env, ours the full buffer and 50 envs per task in lock step, so a step
-# count does not name the same policy; measured on Cheetah-Vel (README, deviations): our 60k
-# checkpoints score 0.70 on the random-to-expert scale of our runs (the 1/3-1/2 rule: 0.43),
-# and one seed of Meta-DT trained on them came within 9 of the paper's figure.
-# `datasets-only` reports the normalised score the rule gives on every env;
-# `--set data.medium_checkpoint_steps=[]` is the paper's rule, and a new rule re-rolls the
-# datasets from the kept SAC checkpoints.
+# count does not name the same policy. Where that was measured, the preset takes a normalised
+# score instead (Cheetah-Vel: MEASURED_MEDIUM_RULE below). `datasets-only` reports the
+# normalised score the rule gives on every env; `--set data.medium_checkpoint_steps=[]` is the
+# paper's rule on the other envs, and a new rule re-rolls the datasets from the kept SAC
+# checkpoints.
 ORIGINAL_MEDIUM_STEPS = {
     "cheetah_vel": (60000,),                          # :95, every task
     # :97, by direction (our tasks alternate +1, -1 as the original's do). That line loads the
@@ -192,7 +191,17 @@ ORIGINAL_PROMPT_RULE = dict(prompt_selection="proportional", prompt_min_start=4)
 # -168.10 +- 11.43 (paired +22.7 +- 9.7 and +22.9 +- 12.0). Envs not measured keep the mean.
 LATENT_G_STAR = {f"eval@{algo}": dict(target_return="max_mean_nearest_train_task_best")
                  for algo in ("meta_dt", "wo_com", "wo_prompt")}
-_PAPER_MEASURED = {"cheetah_vel": {"meta_dt": ORIGINAL_PROMPT_RULE, **LATENT_G_STAR}}
+# Cheetah-Vel's Medium rule: per task, the checkpoint whose normalised return is nearest 0.8
+# (in place of the original's 60k on every task). Measured on one H100 SAC run, 5 seeds, the
+# same checkpoints re-rolled (experiments/results/cheetah_vel_medium_rule_h100): Meta-DT
+# -99.79 +- 1.60 zero-shot and -108.69 +- 5.77 few-shot against the 60k checkpoint's
+# -118.80 +- 5.51 and -131.74 +- 8.35 (nearest 0.7: -122.98 +- 2.63, -121.45 +- 1.00). Our 60k
+# checkpoints score 0.69 and 0.67 on average in two SAC runs but spread over tasks (that run:
+# sd 0.21, 0.10 to 1.07): a step count names no fixed quality under our SAC, a normalised
+# score does (sd 0.05 over tasks). Envs not measured keep the original's steps.
+MEASURED_MEDIUM_RULE = dict(medium_checkpoint_steps=(), medium_low=0.8, medium_high=0.8)
+_PAPER_MEASURED = {"cheetah_vel": {"data": MEASURED_MEDIUM_RULE,
+                                   "meta_dt": ORIGINAL_PROMPT_RULE, **LATENT_G_STAR}}
 
 # (SAC warm-up steps, Meta-DT learning rate and steps on Medium, the same on Expert and
 # Mixed): paper Tables 4 and 6.
