@@ -90,7 +90,7 @@ def test_the_cheetah_vel_paper_preset_picks_per_task_the_checkpoint_nearest_its_
     assert len(set(want.tolist())) > 1                     # the tasks pick different steps
     policies = select_dataset_policies(record, cfg.sac, cfg.data)
     np.testing.assert_array_equal(policies.medium["layer"]["kernel"][:, 1], want)
-    assert policies.summary["medium_checkpoint_step"] == ((want + 1) * 2000).tolist()
+    assert policies.summary["medium_checkpoint_step"] == ((want + 1) * cfg.sac.save_every).tolist()
     original = resolve("cheetah_vel", "paper",
                        overrides={"data": {"medium_checkpoint_steps": [60000]}})
     assert select_dataset_policies(record, cfg.sac, original.data).summary[
