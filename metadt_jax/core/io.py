@@ -41,9 +41,34 @@ def atomic_path(path: str):
             os.remove(tmp)
 
 
+def _holds_only_scalars(value: Any) -> bool:
+    """True for a scalar, or an array (any nesting) whose leaves are all scalars."""
+    if isinstance(value, (list, tuple)):
+        return all(_holds_only_scalars(v) for v in value)
+    return not isinstance(value, dict)
+
+
+def json_text(obj: Any, level: int = 0) -> str:
+    """`json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)`, except that an array of
+    scalars (any nesting) takes one line: a results file's traces [seeds, tasks, T] are a line
+    each rather than a line per number, a third of the size. Strict: NaN or Infinity raises
+    ValueError."""
+    pad = "  " * (level + 1)
+    if isinstance(obj, dict) and obj:
+        # json.dumps's key rules: non-string keys written as their JSON text, sorted as given.
+        items = (f"{pad}{json.dumps(k if isinstance(k, str) else json.dumps(k))}: "
+                 f"{json_text(v, level + 1)}" for k, v in sorted(obj.items()))
+        return "{\n" + ",\n".join(items) + "\n" + "  " * level + "}"
+    if isinstance(obj, (list, tuple)) and obj and not _holds_only_scalars(obj):
+        items = (pad + json_text(v, level + 1) for v in obj)
+        return "[\n" + ",\n".join(items) + "\n" + "  " * level + "]"
+    return json.dumps(obj, allow_nan=False)
+
+
 def write_json(path: str, obj: Any) -> None:
-    """Strict JSON (no NaN or Infinity tokens: ValueError instead), written atomically."""
-    text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    """Strict JSON (`json_text`: no NaN or Infinity tokens, ValueError instead), written
+    atomically."""
+    text = json_text(obj) + "\n"
     with atomic_path(path) as tmp:
         with open(tmp, "w") as f:
             f.write(text)
