@@ -26,7 +26,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from experiments.episode_pages import write_pages
-from experiments.task_pictures import draw_task_pictures
+from experiments.task_pictures import draw_task_pictures, save_png
 
 PAPER_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_results.json")
 ALGO_ORDER = ("meta_dt", "prompt_dt", "generalized_dt", "corro", "csro", "dt", "wo_context",
@@ -214,7 +214,6 @@ def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from metadt_jax.core.io import atomic_path
     groups: Dict[Tuple[str, str, str], List[dict]] = defaultdict(list)
     for r in runs:
         curve = r.get("test_return_curve", {})
@@ -234,12 +233,8 @@ def plot_curves(runs: List[dict], out_dir: str) -> List[str]:
         ax.set_ylabel("test return")
         ax.set_title(f"{env} {dataset} {mode.replace('_', '-')}")
         ax.legend(fontsize=7)
-        fig.tight_layout()
         name = f"{env}-{dataset}-{mode}.png"
-        os.makedirs(os.path.join(out_dir, "curves"), exist_ok=True)
-        with atomic_path(os.path.join(out_dir, "curves", name)) as tmp:
-            fig.savefig(tmp, format="png", dpi=120)
-        plt.close(fig)
+        save_png(fig, os.path.join(out_dir, "curves", name), dpi=120)
         written.append(name)
     return written
 

@@ -96,7 +96,7 @@ def returns_picture(run: dict, path: str) -> dict:
     ax.set_title(f"{run['env']} {run['dataset']} {run['algo']} {run['mode'].replace('_', '-')}",
                  fontsize=9)
     ax.legend(fontsize=7, loc="best")
-    _save(fig, path)
+    save_png(fig, path)
     return drawn
 
 
@@ -137,7 +137,7 @@ def traces_picture(run: dict, path: str) -> dict:
     axes[0, 0].legend(fontsize=6, loc="best")
     fig.suptitle(f"{run['env']} {run['algo']} {run['mode'].replace('_', '-')}: evaluation "
                  f"episode {traces['episode']} of each test task", fontsize=9)
-    _save(fig, path)
+    save_png(fig, path)
     return drawn
 
 
@@ -167,13 +167,24 @@ def _panel(ax, name: str, agent: np.ndarray, others: Dict[str, Optional[np.ndarr
         ax.set_xlabel("step", fontsize=7)
 
 
-def _save(fig, path: str) -> None:
+def save_png(fig, path: str, dpi: int = DPI) -> None:
+    """Lays out, writes (atomically) and closes a matplotlib figure as a 256-colour palette
+    PNG: line plots on white lose nothing visible, and the file is ~40% of matplotlib's RGBA
+    one (results folders are committed and travel to the device machine)."""
+    import io
+
     import matplotlib.pyplot as plt
+    from PIL import Image
+
     from metadt_jax.core.io import atomic_path
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
+    rendered = io.BytesIO()
+    fig.savefig(rendered, format="png", dpi=dpi)
     plt.close(fig)
+    rendered.seek(0)
+    palette = Image.open(rendered).convert("RGB").quantize(colors=256)
+    with atomic_path(path) as tmp:
+        palette.save(tmp, format="PNG", optimize=True)
 
 
 def draw_task_pictures(runs: List[dict], root: str, algo_order: Sequence[str] = ()) -> List[str]:

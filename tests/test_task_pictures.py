@@ -61,6 +61,7 @@ def _check_pictures(run_dir, results, series):
         assert os.path.relpath(png, run_dir) in report
         drawn[kind] = json.load(open(meta))
         assert _png_size(png) == (drawn[kind]["width"], drawn[kind]["height"])
+        assert Image.open(png).mode == "P"                          # a 256-colour palette
         pixels = np.asarray(Image.open(png).convert("RGB"))
         assert pixels.shape == (drawn[kind]["height"], drawn[kind]["width"], 3)
         assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10   # not blank
@@ -178,3 +179,34 @@ def test_page_assets_rewritten_to_local_copies(cheetah_run, tmp_path):
     assert '"lilgui": "/node_modules/lil-gui/dist/lil-gui.esm.js"' in local
     assert '"viewer": "/viewer/viewer.js"' in local
     assert '"three": "/node_modules/three/build/three.module.js"' in local
+
+
+def test_save_png_keeps_the_drawing_in_a_palette_and_writes_only_its_file(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.task_pictures import save_png
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(3, 2))
+        for i in range(4):
+            ax.plot([0, 1, 2], [i, i + 1, i * 2], label=str(i))
+        ax.fill_between([0, 1, 2], [0, 0, 0], [1, 2, 1], alpha=0.2)
+        ax.legend()
+        return fig
+
+    path = tmp_path / "sub" / "f.png"
+    save_png(figure(), str(path), dpi=100)
+    assert _png_size(str(path)) == (300, 200)
+    drawn = np.asarray(Image.open(path).convert("RGB"), dtype=np.int16)
+    reference = figure()
+    reference.tight_layout()
+    reference.canvas.draw()
+    rgb = np.asarray(reference.canvas.buffer_rgba())[..., :3].astype(np.int16)
+    plt.close(reference)
+    # 256 colours of an anti-aliased line plot: every pixel within a few levels of the RGBA
+    # rendering, most of them exact.
+    error = np.abs(drawn - rgb).max(-1)
+    assert error.max() <= 32 and np.mean(error == 0) > 0.95
+    assert os.listdir(path.parent) == ["f.png"]
