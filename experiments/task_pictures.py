@@ -170,7 +170,7 @@ def _panel(ax, name: str, agent: np.ndarray, others: Dict[str, Optional[np.ndarr
 def save_png(fig, path: str, dpi: int = DPI) -> None:
     """Lays out, writes (atomically) and closes a matplotlib figure as a 256-colour palette
     PNG: line plots on white lose nothing visible, and the file is ~40% of matplotlib's RGBA
-    one (results folders are committed and travel to the device machine)."""
+    one (the results folders are committed)."""
     import io
 
     import matplotlib.pyplot as plt

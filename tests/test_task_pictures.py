@@ -205,8 +205,8 @@ def test_save_png_keeps_the_drawing_in_a_palette_and_writes_only_its_file(tmp_pa
     reference.canvas.draw()
     rgb = np.asarray(reference.canvas.buffer_rgba())[..., :3].astype(np.int16)
     plt.close(reference)
-    # 256 colours of an anti-aliased line plot: every pixel within a few levels of the RGBA
-    # rendering, most of them exact.
+    # 256 colours of an anti-aliased line plot: every pixel within 32 levels of the RGBA
+    # rendering, more than 95% of them exact.
     error = np.abs(drawn - rgb).max(-1)
     assert error.max() <= 32 and np.mean(error == 0) > 0.95
     assert os.listdir(path.parent) == ["f.png"]

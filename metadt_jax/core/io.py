@@ -51,7 +51,7 @@ def _holds_only_scalars(value: Any) -> bool:
 def json_text(obj: Any, level: int = 0) -> str:
     """`json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)`, except that an array of
     scalars (any nesting) takes one line: a results file's traces [seeds, tasks, T] are a line
-    each rather than a line per number, a third of the size. Strict: NaN or Infinity raises
+    each rather than a line per number, about half the size. Strict: NaN or Infinity raises
     ValueError."""
     pad = "  " * (level + 1)
     if isinstance(obj, dict) and obj:
