@@ -5,6 +5,7 @@ evaluation episode traced over time (`Env.trace`) against the task's target and 
 data and one Expert episode. Each PNG has the data it draws beside it as JSON."""
 from __future__ import annotations
 
+import io
 import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -171,8 +172,6 @@ def save_png(fig, path: str, dpi: int = DPI) -> None:
     """Lays out, writes (atomically) and closes a matplotlib figure as a 256-colour palette
     PNG: line plots on white lose nothing visible, and the file is ~40% of matplotlib's RGBA
     one (the results folders are committed)."""
-    import io
-
     import matplotlib.pyplot as plt
     from PIL import Image
 
