@@ -102,3 +102,16 @@ def jax_platform_error() -> str | None:
                 f"{': ' + str(err)[:120] if str(err) else ''}); unset JAX_PLATFORMS, or set it "
                 "to cpu or to an accelerator this machine has")
     return None
+
+
+def add_trained_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags that name a run trained in a cache (the probes that read one): --env,
+    --cache, --preset, --num-seeds, --dataset and --set (`experiments.run.parse_overrides`
+    reads the last)."""
+    p.add_argument("--env", required=True, type=env_name)
+    p.add_argument("--cache", required=True)
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--num-seeds", type=positive_int, default=5)
+    p.add_argument("--dataset", default="medium")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE")
+

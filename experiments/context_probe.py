@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli_types import env_name, positive_int
+from experiments.cli_types import add_trained_run_arguments
 
 
 def task_mean_latents(z: np.ndarray, h: int) -> np.ndarray:
@@ -74,20 +74,15 @@ def probe_world_model(wm, params, wm_cfg, data) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.context_probe", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", required=True, type=env_name)
-    p.add_argument("--cache", required=True)
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--num-seeds", type=positive_int, default=5)
-    p.add_argument("--dataset", default="medium")
-    p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE")
+    add_trained_run_arguments(p)
     args = p.parse_args(argv)
     from experiments.run import UsageError, error_exit, parse_overrides
     try:
         from metadt_jax.algos.meta_dt.stages import load_trained
         from metadt_jax.algos.meta_dt.train_world_model import make_world_model
         from metadt_jax.cache import dataset_path
-        from metadt_jax.configs import resolve
         from metadt_jax.data.dataset import load_dataset
+        from metadt_jax.configs import resolve
         cfg = resolve(args.env, args.preset, dataset=args.dataset, num_seeds=args.num_seeds,
                       overrides=parse_overrides(args.set))
         trained = load_trained(cfg, args.cache)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cli_types import env_name, positive_int
+from experiments.cli_types import add_trained_run_arguments, positive_int
 
 
 def window_placement(sums: np.ndarray, h: int, early: int) -> dict:
@@ -63,14 +63,9 @@ def trained_demo_window_sums(cfg, trained, cache: str) -> np.ndarray:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.prompt_windows", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", required=True, type=env_name)
-    p.add_argument("--cache", required=True)
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--num-seeds", type=positive_int, default=5)
-    p.add_argument("--dataset", default="medium")
+    add_trained_run_arguments(p)
     p.add_argument("--early", type=positive_int, default=25,
                    help="the step that ends the start-up, for the mass share (default 25)")
-    p.add_argument("--set", action="append", default=[], metavar="STAGE.FIELD=VALUE")
     args = p.parse_args(argv)
     from experiments.run import UsageError, error_exit, parse_overrides
     try:

@@ -182,6 +182,19 @@ def test_second_mode_reuses_every_trained_stage(smoke_run, capsys):
     assert results["mode"] == "few_shot" and len(results["test_episode_returns"][0][0]) == 2
 
 
+def test_context_probe_of_a_trained_run(smoke_run, capsys):
+    """experiments.context_probe reads the smoke run's world models: a line per seed, its
+    shares and errors in range."""
+    from experiments import context_probe
+    _, cache, _, _ = smoke_run
+    assert context_probe.main(["--env", "point_robot", "--preset", "smoke", "--num-seeds", "2",
+                               "--cache", cache]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["seed"] for r in rows] == [0, 1] and all(r["decoders"] == "both" for r in rows)
+    assert all(0 <= r["z_task_accuracy"] <= 1 and r["reward_rms"] > 0 and
+               0 <= r["reward_rmse_own_z"] and 0 <= r["reward_rmse_swapped_z"] for r in rows)
+
+
 def test_prompt_windows_of_a_trained_run(smoke_run, capsys):
     """experiments.prompt_windows reads the smoke run's datasets and world models: a line per
     seed, every demo trajectory of every training task counted (5 each)."""
