@@ -57,11 +57,12 @@ def probe_world_model(wm, params, wm_cfg, data) -> dict:
     obs, actions = data["observations"], data["actions"]
     rewards, next_obs = data["rewards"], data["next_observations"]
     h = wm_cfg.context_horizon
-    z = np.asarray(jax.jit(lambda: encode_episodes(wm, params, wm_cfg, obs, actions, rewards,
-                                                    next_obs))())
+    # The arrays are arguments, not constants baked into the programs.
+    z = np.asarray(jax.jit(lambda p, o, a, r, n: encode_episodes(wm, p, wm_cfg, o, a, r, n))(
+        params, obs, actions, rewards, next_obs))
     means = task_mean_latents(z, h)
-    decode = jax.jit(lambda zz: wm.apply(params, obs, actions, next_obs, zz,
-                                         method=wm.decode).reward)
+    reward_of = jax.jit(lambda p, o, a, n, zz: wm.apply(p, o, a, n, zz, method=wm.decode).reward)
+    decode = lambda zz: reward_of(params, obs, actions, next_obs, zz)
     r = np.asarray(rewards)[:, :, h:]
     rmse = lambda pred: float(np.sqrt(np.mean(np.square(np.asarray(pred)[:, :, h:] - r))))
     return {"z_task_accuracy": round(nearest_task_accuracy(z[:, :, h:], means), 4),
@@ -80,8 +81,6 @@ def main(argv=None) -> int:
     try:
         from metadt_jax.algos.meta_dt.stages import load_trained
         from metadt_jax.algos.meta_dt.train_world_model import make_world_model
-        from metadt_jax.cache import dataset_path
-        from metadt_jax.data.dataset import load_dataset
         from metadt_jax.configs import resolve
         cfg = resolve(args.env, args.preset, dataset=args.dataset, num_seeds=args.num_seeds,
                       overrides=parse_overrides(args.set))
@@ -89,16 +88,13 @@ def main(argv=None) -> int:
         if trained.params.world_model is None:
             raise UsageError("this config trains no world model (meta_dt.use_context=false "
                              "with meta_dt.prompt_selection=random): nothing to probe")
-        env = trained.env
-        dataset = load_dataset(dataset_path(args.cache, cfg, cfg.dataset, env), env=env,
-                               dataset_type=cfg.dataset)
-        data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(trained.train_ids).items()}
-        wm = make_world_model(cfg.world_model, env.obs_dim)
+        wm = make_world_model(cfg.world_model, trained.env.obs_dim)
         for i, seed in enumerate(trained.seeds):
             params = jax.tree.map(lambda x: x[i], trained.params.world_model)
             print(json.dumps({"env": args.env, "seed": seed,
                               "decoders": cfg.world_model.decoders,
-                              **probe_world_model(wm, params, cfg.world_model, data)}),
+                              **probe_world_model(wm, params, cfg.world_model,
+                                                 trained.train_data)}),
                   flush=True)
     except (Exception, KeyboardInterrupt) as err:
         return error_exit(err)

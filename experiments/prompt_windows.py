@@ -19,7 +19,6 @@ import json
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli_types import add_trained_run_arguments, positive_int
@@ -42,16 +41,11 @@ def window_placement(sums: np.ndarray, h: int, early: int) -> dict:
                 from_h[:, :early - h].sum(-1) / from_h.sum(-1))), 4)}
 
 
-def trained_demo_window_sums(cfg, trained, cache: str) -> np.ndarray:
+def trained_demo_window_sums(cfg, trained) -> np.ndarray:
     """[seed, task, demo, W] window error sums of the training tasks' demo trajectories."""
     from metadt_jax.algos.meta_dt.train_transformer import demo_trajectory_ids, demo_window_sums
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
-    from metadt_jax.cache import dataset_path
-    from metadt_jax.data.dataset import load_dataset
-    env = trained.env
-    dataset = load_dataset(dataset_path(cache, cfg, cfg.dataset, env), env=env,
-                           dataset_type=cfg.dataset)
-    data = {k: jnp.asarray(v) for k, v in dataset.tasks_view(trained.train_ids).items()}
+    env, data = trained.env, trained.train_data
     arrays = [data[name] for name in ("observations", "actions", "rewards", "next_observations")]
     ids = demo_trajectory_ids(cfg.meta_dt, data["rewards"])
     wm = make_world_model_train(cfg.world_model, env.obs_dim).model
@@ -80,7 +74,7 @@ def main(argv=None) -> int:
             raise UsageError(f"--early must be in ({h}, {windows}] (above the context horizon "
                              f"h, at most the number of prompt windows); got {args.early}")
         trained = load_trained(cfg, args.cache)
-        sums = trained_demo_window_sums(cfg, trained, args.cache)
+        sums = trained_demo_window_sums(cfg, trained)
         for seed, seed_sums in zip(trained.seeds, sums):
             print(json.dumps({"env": args.env, "seed": seed, "h": h,
                               **window_placement(seed_sums, h, args.early)}), flush=True)

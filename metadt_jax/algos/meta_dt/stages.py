@@ -340,6 +340,9 @@ class TrainedPolicy(NamedTuple):
     seeds: List[int]
     train_ids: np.ndarray
     test_ids: np.ndarray
+    # The training tasks' data the run trained on ({observations, actions, rewards,
+    # next_observations}: [task, episode, T, ...]), for probes of its models.
+    train_data: Dict[str, jax.Array]
 
     def tasks(self, ids):
         """The task parameters of task ids `ids` ([n] arrays), as the evaluator takes them.
@@ -387,4 +390,4 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     latents = task_latents_program(cfg, models.wm_trainer.model)(wm_params, data.train_data)
     return TrainedPolicy(env, models.evaluator,
                          policy_params(dt_params, wm_params, data, len(seeds), latents), seeds,
-                         data.train_ids, data.test_ids)
+                         data.train_ids, data.test_ids, data.train_data)
