@@ -12,9 +12,11 @@ from envs import ENVS
 from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, load_sac_scores,
                                                medium_checkpoints, medium_rule_text,
                                                save_sac_record, save_sac_scores,
-                                               select_dataset_policies, select_medium)
+                                               score_sac_record, select_dataset_policies,
+                                               select_medium)
+from metadt_jax.collect.sac import Actor
 from metadt_jax.configs import MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, resolve
-from metadt_jax.core.errors import ConfigError, DatasetError
+from metadt_jax.core.errors import ConfigError, DatasetError, NonFiniteError
 
 
 def _record(n_tasks: int, n_ckpt: int, seed: int = 0) -> SACRecord:
@@ -159,3 +161,23 @@ def test_sac_record_file_round_trip_and_refusals(tmp_path):
     open(path, "wb").write(b"not a zip")
     with pytest.raises(DatasetError, match="SAC checkpoints .* cannot be read"):
         load_sac_record(path, "abc", split)
+
+
+def test_a_nan_checkpoint_stops_the_scoring_naming_its_task():
+    """Scoring is where a diverging simulation shows after SAC: a NaN score or R_random stops
+    the stage (NonFiniteError) naming the task, instead of picking a Medium checkpoint by it."""
+    env = envs.make("point_robot")
+    cfg = resolve("point_robot", "smoke")
+    sac = dataclasses.replace(cfg.sac, score_episodes=1, random_episodes=1)
+    split = env.task_split()
+    n_tasks, n_ckpt = 50, 2
+    actor = Actor(sac.hidden, env.act_dim).init(jax.random.key(0), np.zeros(env.obs_dim))
+    # Every task's two checkpoints are this actor; task 7's second one is all NaN.
+    checkpoints = jax.tree.map(lambda x: np.broadcast_to(x, (n_tasks, n_ckpt) + x.shape).copy(),
+                               actor)
+    for leaf in jax.tree.leaves(checkpoints):
+        leaf[7, 1] = np.nan
+    trained = SACRecord(checkpoints, {"sac_seconds": 1.0})
+    with pytest.raises(NonFiniteError, match=r"checkpoint scoring episodes became NaN or inf "
+                                             r"on 1 of 50 tasks \(ids \[7\]\)"):
+        score_sac_record(env, split, sac, cfg.data, trained)

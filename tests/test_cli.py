@@ -274,6 +274,14 @@ def test_datasets_only_reports_the_cached_data_and_stops(tmp_path, smoke_run, ca
         i for i, (e, r) in enumerate(zip(sac["expert_return"], sac["random_return"])) if e <= r]
     assert report["medium_rule"] == sac["medium_rule"] in printed
     assert report["sac_checkpoints"]["bytes"] == os.path.getsize(report["sac_checkpoints"]["path"])
+    # Every episode of each part, all finite (each part stops the stage at a NaN): SAC's
+    # training episodes, every checkpoint's scoring episodes, R_random's, Medium's and Expert's.
+    n_tasks, n_episodes = data.rewards.shape[:2]
+    assert report["finite_episodes"] == {
+        "sac_training": n_tasks * (cfg.sac.total_steps // POINT_ROBOT.episode_len),
+        "checkpoint_scoring": n_tasks * (cfg.sac.total_steps // cfg.sac.save_every)
+        * cfg.sac.score_episodes,
+        "random_policy": n_tasks * cfg.sac.random_episodes, "datasets": 2 * n_tasks * n_episodes}
 
 
 def _one_error_line(capsys, argv, match):

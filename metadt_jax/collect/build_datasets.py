@@ -355,6 +355,13 @@ def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     scores, r_random = checkpoint_and_random_returns(
         env, tasks, trained.checkpoints, sac_cfg, keys.score, keys.random,
         data_cfg.rollout_actions, stage_batch(env, sac_cfg, data_cfg, n_tasks))
+    # A mean is finite only if every episode in it is: one NaN episode names its task here.
+    for name, means in (("checkpoint scoring", scores), ("random policy", r_random[:, None])):
+        diverged = np.flatnonzero(~np.isfinite(means).all(1))
+        if diverged.size:
+            raise NonFiniteError(f"{name} episodes became NaN or inf on {diverged.size} of "
+                                 f"{n_tasks} tasks (ids {diverged.tolist()}): the simulation "
+                                 f"diverged")
     return SACRecord(trained.checkpoints, {
         **trained.summary, "after_sac_seconds": {"scoring": time.perf_counter() - t0},
         "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist()})

@@ -22,6 +22,7 @@ from metadt_jax.collect.build_datasets import (load_dataset_policies, load_sac_r
                                                tasks_expert_not_above_random, train_sac_record)
 from metadt_jax.configs import RunConfig
 from metadt_jax.core.checkpoint import remove
+from metadt_jax.core.errors import NonFiniteError
 from metadt_jax.core.locks import exclusive
 from metadt_jax.data.dataset import OfflineDataset, load_dataset, save_dataset
 
@@ -154,7 +155,27 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
             "medium_checkpoint_step": sac.get("medium_checkpoint_step"),
             "medium_normalised_return": sac.get("medium_normalised_return"),
             "sac_unlearned_task_ids": sac_unlearned_tasks(dataset),
+            "finite_episodes": finite_episode_counts(cfg, env, sac, loaded[cfg.dataset]),
             "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"}
+
+
+def finite_episode_counts(cfg: RunConfig, env, sac: dict, dataset: OfflineDataset) -> dict:
+    """How many episodes of each part of the data stage were finite. Each part stops the stage
+    at its first NaN or inf (SAC's training episodes: `train_sac`; checkpoint scoring and the
+    random policy: `score_sac_record`; datasets: `load_dataset`), so a finished stage's counts
+    are its episodes; the scores in the record are checked again here. `sac`: the data
+    stage's record (empty for data made elsewhere: datasets only)."""
+    n_tasks, n_episodes = dataset.rewards.shape[:2]
+    counts = {"datasets": 2 * n_tasks * n_episodes}           # medium and expert; mixed of them
+    if sac:
+        scores = np.asarray(sac["checkpoint_scores"], float)
+        r_random = np.asarray(sac["random_return"], float)
+        if not (np.isfinite(scores).all() and np.isfinite(r_random).all()):
+            raise NonFiniteError("the data stage's record holds NaN or inf checkpoint scores")
+        counts.update(sac_training=n_tasks * (cfg.sac.total_steps // env.episode_len),
+                      checkpoint_scoring=scores.size * cfg.sac.score_episodes,
+                      random_policy=n_tasks * cfg.sac.random_episodes)
+    return counts
 
 
 def _normalised_returns(per_task: np.ndarray, sac: dict, dataset: OfflineDataset) -> dict:
