@@ -252,6 +252,9 @@ def test_datasets_only_reports_the_cached_data_and_stops(tmp_path, smoke_run, ca
         np.testing.assert_allclose(got["return_per_task"], per_task, rtol=1e-6)
         np.testing.assert_allclose(got["return_test_tasks"], per_task[45:].mean(), rtol=1e-6)
         np.testing.assert_allclose(got["return_train_tasks"], per_task[:45].mean(), rtol=1e-6)
+        spread = data.rewards.sum(-1).std(1)
+        np.testing.assert_allclose(got["return_sd_per_task"], spread, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got["return_sd_within_task_mean"], spread.mean(), rtol=1e-5)
         assert f"{kind} {got['return_mean']:.2f}" in printed
         # The normalised score per task, (R - R_random) / (R_expert - R_random), with no
         # scale (None) where SAC did not learn the task; the means over the learned ones.

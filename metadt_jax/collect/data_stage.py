@@ -131,11 +131,17 @@ def dataset_report(cfg: RunConfig, env, cache: str, progress: bool,
     for kind in ("medium", "expert", "mixed"):
         path = dataset_path(cache, cfg, kind, env)
         dataset = loaded.get(kind) or load_dataset(path, env=env, dataset_type=kind)
-        per_task = dataset.episode_returns().mean(1)                  # [task]
+        returns = dataset.episode_returns()                          # [task, episode]
+        per_task = returns.mean(1)                                    # [task]
+        # How alike a task's episodes are: with the policy's mode action and a small reset
+        # noise they can be nearly one trajectory.
+        spread = returns.std(1)                                       # [task]
         per_type[kind] = {"return_mean": float(per_task.mean()),
                           "return_train_tasks": float(per_task[dataset.train_ids].mean()),
                           "return_test_tasks": float(per_task[dataset.test_ids].mean()),
-                          "return_per_task": per_task.tolist(), "path": path}
+                          "return_per_task": per_task.tolist(),
+                          "return_sd_within_task_mean": float(spread.mean()),
+                          "return_sd_per_task": spread.tolist(), "path": path}
         if sac:
             per_type[kind].update(_normalised_returns(per_task, sac, dataset))
     record = sac_record_path(cache, cfg, env)
