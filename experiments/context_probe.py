@@ -50,26 +50,31 @@ def next_task_latents(means: np.ndarray, shape: tuple) -> np.ndarray:
                                           (means.shape[1],)), shape)
 
 
-def probe_world_model(wm, params, wm_cfg, data) -> dict:
-    """One seed's world model on the training data ({observations, actions, rewards,
-    next_observations}: [task, episode, T, ...]) -> this module's JSON fields."""
+def make_world_model_probe(wm, wm_cfg):
+    """-> probe(params, data): one seed's world model on the training data ({observations,
+    actions, rewards, next_observations}: [task, episode, T, ...]) -> this module's JSON
+    fields. The encoder and the reward decoder compile once, for every seed: the parameters
+    and arrays are arguments, not constants baked into the programs."""
     from metadt_jax.algos.meta_dt.train_transformer import encode_episodes
-    obs, actions = data["observations"], data["actions"]
-    rewards, next_obs = data["rewards"], data["next_observations"]
-    h = wm_cfg.context_horizon
-    # The arrays are arguments, not constants baked into the programs.
-    z = np.asarray(jax.jit(lambda p, o, a, r, n: encode_episodes(wm, p, wm_cfg, o, a, r, n))(
-        params, obs, actions, rewards, next_obs))
-    means = task_mean_latents(z, h)
+    encode = jax.jit(lambda p, o, a, r, n: encode_episodes(wm, p, wm_cfg, o, a, r, n))
     reward_of = jax.jit(lambda p, o, a, n, zz: wm.apply(p, o, a, n, zz, method=wm.decode).reward)
-    decode = lambda zz: reward_of(params, obs, actions, next_obs, zz)
-    r = np.asarray(rewards)[:, :, h:]
-    rmse = lambda pred: float(np.sqrt(np.mean(np.square(np.asarray(pred)[:, :, h:] - r))))
-    return {"z_task_accuracy": round(nearest_task_accuracy(z[:, :, h:], means), 4),
-            "reward_rmse_own_z": round(rmse(decode(jnp.asarray(z))), 4),
-            "reward_rmse_swapped_z": round(rmse(decode(jnp.asarray(
-                next_task_latents(means, z.shape)))), 4),
-            "reward_rms": round(float(np.sqrt(np.mean(np.square(r)))), 4)}
+    h = wm_cfg.context_horizon
+
+    def probe(params, data) -> dict:
+        obs, actions = data["observations"], data["actions"]
+        rewards, next_obs = data["rewards"], data["next_observations"]
+        z = np.asarray(encode(params, obs, actions, rewards, next_obs))
+        means = task_mean_latents(z, h)
+        decode = lambda zz: reward_of(params, obs, actions, next_obs, zz)
+        r = np.asarray(rewards)[:, :, h:]
+        rmse = lambda pred: float(np.sqrt(np.mean(np.square(np.asarray(pred)[:, :, h:] - r))))
+        return {"z_task_accuracy": round(nearest_task_accuracy(z[:, :, h:], means), 4),
+                "reward_rmse_own_z": round(rmse(decode(jnp.asarray(z))), 4),
+                "reward_rmse_swapped_z": round(rmse(decode(jnp.asarray(
+                    next_task_latents(means, z.shape)))), 4),
+                "reward_rms": round(float(np.sqrt(np.mean(np.square(r)))), 4)}
+
+    return probe
 
 
 def main(argv=None) -> int:
@@ -88,14 +93,13 @@ def main(argv=None) -> int:
         if trained.params.world_model is None:
             raise UsageError("this config trains no world model (meta_dt.use_context=false "
                              "with meta_dt.prompt_selection=random): nothing to probe")
-        wm = make_world_model(cfg.world_model, trained.env.obs_dim)
+        probe = make_world_model_probe(make_world_model(cfg.world_model, trained.env.obs_dim),
+                                       cfg.world_model)
         for i, seed in enumerate(trained.seeds):
             params = jax.tree.map(lambda x: x[i], trained.params.world_model)
             print(json.dumps({"env": args.env, "seed": seed,
                               "decoders": cfg.world_model.decoders,
-                              **probe_world_model(wm, params, cfg.world_model,
-                                                 trained.train_data)}),
-                  flush=True)
+                              **probe(params, trained.train_data)}), flush=True)
     except (Exception, KeyboardInterrupt) as err:
         return error_exit(err)
     return 0
