@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import functools
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -88,6 +88,9 @@ class Env(abc.ABC):
     # Episodes that may run at once: None for pure-JAX envs; host-simulated envs (Meta-World)
     # hold one simulator per running episode, and the data stage stays below their cap.
     max_parallel_episodes: Optional[int] = None
+    # The constructor's simulator settings, by keyword, with the values each accepts (`{}`: no
+    # simulator to set, as Point-Robot). `simulator_settings()` returns one value of each.
+    simulator_choices: Dict[str, Tuple[str, ...]] = {}
 
     @abc.abstractmethod
     def sample_tasks(self, key: jax.Array, n: int) -> Any:

@@ -75,6 +75,7 @@ class MJXLocomotion(Env):
     uniform_qvel_noise: bool = False   # hopper/walker: qvel noise U(±scale); else scale·N(0, 1)
     reset_noise: float = 0.1
     action_high = 1.0
+    simulator_choices = {"physics": PHYSICS, "matmul_precision": MATMUL_PRECISIONS}
 
     def __init__(self, physics: str = "fast", matmul_precision: str = "highest"):
         if matmul_precision not in MATMUL_PRECISIONS:

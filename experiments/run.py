@@ -222,12 +222,12 @@ def _list_config(args) -> int:
 
 
 def _datasets_only(cfg, out: str, cache: str, progress: bool, checkpoint_every: float) -> int:
-    import envs
+    from metadt_jax.configs import make_env
     from metadt_jax.core.io import write_json
     from metadt_jax.collect.data_stage import dataset_report
     from metadt_jax.pipeline import check_output_dir
     check_output_dir(out)
-    report = dataset_report(cfg, envs.make(cfg.env), cache, progress, checkpoint_every,
+    report = dataset_report(cfg, make_env(cfg), cache, progress, checkpoint_every,
                             os.path.join(out, "logs"))
     write_json(os.path.join(out, "datasets.json"), report)
     means = ", ".join(f"{kind} {d['return_mean']:.2f}" + (

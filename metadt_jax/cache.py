@@ -38,7 +38,7 @@ def sac_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str
 
 
 def dataset_path(cache: str, cfg: RunConfig, dataset_type: str, env: Env) -> str:
-    """env: `envs.make(cfg.env)`, whose simulator settings are part of the data's hash."""
+    """env: `configs.make_env(cfg)`, whose simulator settings are part of the data's hash."""
     folder = f"{cfg.env}-{data_stage_hash(env, cfg.sac, cfg.data)}"
     return os.path.join(cache, "datasets", folder, f"{dataset_type}.npz")
 

@@ -17,14 +17,13 @@ import jaxlib
 from jax.experimental.compilation_cache import compilation_cache
 import numpy as np
 
-import envs
 import metadt_jax.algos  # noqa: F401  (the families register their algorithms on import)
 from metadt_jax.algos.common import (FAMILIES, SCORES, Family, FamilyJob, ShownEpisode,
                                      run_seeds, shown_episode, task_data)
 from metadt_jax.cache import dataset_path, model_dir
 from metadt_jax.collect.build_datasets import sac_peak_bytes
 from metadt_jax.collect.data_stage import ensure_datasets, sac_unlearned_tasks
-from metadt_jax.configs import MODES, RunConfig, check_algo
+from metadt_jax.configs import MODES, RunConfig, check_algo, make_env
 from metadt_jax.core.errors import ConfigError, NonFiniteError
 from metadt_jax.core.io import atomic_path, write_json
 from metadt_jax.core.parallel import data_parallel, device_memory_bytes
@@ -125,7 +124,7 @@ def run(cfg: RunConfig, out_dir: str, cache: str = "cache", progress: bool = Tru
             os.remove(os.path.join(out_dir, name))
     dp = data_parallel(devices, (("world_model.batch_size", cfg.world_model.batch_size),
                                  ("meta_dt.batch_size", cfg.meta_dt.batch_size)))
-    env = envs.make(cfg.env)
+    env = make_env(cfg)
     family = FAMILIES.get(check_algo(cfg.algo).family)
     check_memory(cfg, env, cache, family)
     seeds = run_seeds(cfg)

@@ -1,5 +1,7 @@
 import dataclasses
+import json
 
+import mujoco
 import pytest
 
 import envs
@@ -230,6 +232,48 @@ def test_the_data_hash_holds_the_simulator_settings():
     point = resolve("point_robot", "smoke")
     assert data_stage_hash(envs.make("point_robot"), point.sac, point.data) == stage_hash(
         point.sac, point.data)
+
+
+def test_sim_sets_the_physics_of_the_run_env_and_its_data_hash():
+    """`--set sim.physics=exact` builds the env with the gym files' solver and integrator
+    (hopper: RK4, 100 iterations) and so gives its data another cache folder; the defaults
+    are the env's own."""
+    from metadt_jax.cache import data_stage_hash
+    from metadt_jax.configs import make_env
+    fast = resolve("hopper_param", "paper")
+    exact = resolve("hopper_param", "paper", overrides={"sim": {"physics": "exact"}})
+    fast_env, exact_env = make_env(fast), make_env(exact)
+    assert fast_env.simulator_settings() == {"physics": "fast", "matmul_precision": "highest"}
+    assert exact_env.simulator_settings() == {"physics": "exact", "matmul_precision": "highest"}
+    assert (exact_env.mj_model.opt.integrator, exact_env.mj_model.opt.iterations) == (
+        mujoco.mjtIntegrator.mjINT_RK4, 100)
+    assert (fast_env.mj_model.opt.integrator, fast_env.mj_model.opt.iterations) == (
+        mujoco.mjtIntegrator.mjINT_EULER, 4)
+    assert data_stage_hash(fast_env, fast.sac, fast.data) != data_stage_hash(
+        exact_env, exact.sac, exact.data)
+    assert exact.to_dict()["sim"] == {"physics": "exact", "matmul_precision": "highest"}
+
+
+@pytest.mark.parametrize("env, fields, message", [
+    ("point_robot", {"physics": "exact"},
+     "sim.physics must be 'fast': point_robot has no simulator to set"),
+    ("hopper_param", {"physics": "rk4"}, "sim.physics must be one of fast, exact; got 'rk4'"),
+    ("walker_param", {"matmul_precision": "tf32"},
+     "sim.matmul_precision must be one of highest, default; got 'tf32'"),
+])
+def test_a_sim_setting_an_env_lacks_or_does_not_accept_is_refused(env, fields, message):
+    with pytest.raises(ConfigError, match=message):
+        resolve(env, overrides={"sim": fields})
+
+
+def test_a_config_saved_before_the_sim_stage_is_the_same_config():
+    """Runs saved before `sim` existed have no such key; at its defaults a config is that one
+    (resume and the sweep's reuse compare saved configs), and not at other physics."""
+    saved = json.loads(json.dumps(resolve("hopper_param", "paper").to_dict()))
+    saved.pop("sim")
+    assert resolve("hopper_param", "paper").made(saved)
+    assert not resolve("hopper_param", "paper",
+                       overrides={"sim": {"physics": "exact"}}).made(saved)
 
 
 def test_a_field_marked_hash_omits_default_keeps_the_hashes_at_its_default():

@@ -11,7 +11,8 @@ import hashlib
 import json
 from typing import Any, Dict, Tuple
 
-from envs import ENVS
+import envs
+from envs import ENVS, MJX_ENVS, Env
 from envs.registry import UnknownNameError
 from metadt_jax.configs.algorithms import ALGORITHMS, Algorithm, own_stage_classes
 from metadt_jax.configs.presets import (MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, PRESETS,
@@ -19,7 +20,8 @@ from metadt_jax.configs.presets import (MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_ST
 from metadt_jax.configs.stages import (CHOICES, DATASETS, HASH_OMITS_DEFAULT,
                                        LATENT_TARGET_RETURNS, MODES, ROLLOUT_ACTIONS,
                                        DatasetConfig, EvalConfig, MetaDTConfig, SACConfig,
-                                       SplitConfig, WorldModelConfig, checkpoint_layout)
+                                       SimulatorConfig, SplitConfig, WorldModelConfig,
+                                       checkpoint_layout)
 from metadt_jax.core.checks import (as_field_value, check, check_choice, check_field_types,
                                     check_positive, check_positive_ints)
 from metadt_jax.core.errors import ConfigError
@@ -28,7 +30,8 @@ from metadt_jax.core.errors import ConfigError
 MAX_SEED = 2 ** 31 - 1
 # The stages every run carries, by name; an algorithm may add its own (`Algorithm.stages`).
 SHARED_STAGES = {"sac": SACConfig, "data": DatasetConfig, "world_model": WorldModelConfig,
-                 "meta_dt": MetaDTConfig, "eval": EvalConfig, "split": SplitConfig}
+                 "meta_dt": MetaDTConfig, "eval": EvalConfig, "split": SplitConfig,
+                 "sim": SimulatorConfig}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +49,7 @@ class RunConfig:
     meta_dt: MetaDTConfig
     eval: EvalConfig
     split: SplitConfig = SplitConfig()
+    sim: SimulatorConfig = SimulatorConfig()
     # The algorithm's own stages as (name, config) pairs, e.g. the TD baselines' `td` and
     # encoder stage; read as attributes (cfg.td).
     own_stages: Tuple[Tuple[str, Any], ...] = ()
@@ -76,6 +80,9 @@ class RunConfig:
             for name, stage in self.stages().items():
                 if isinstance(config.get(name), dict):
                     config[name] = _without_omitted_defaults(stage, config[name])
+                # A stage at its omitted defaults is a stage saved before it existed.
+                if config.get(name) == {}:
+                    del config[name]
             return config
         return identity(saved) == identity(json.loads(json.dumps(self.to_dict())))
 
@@ -264,8 +271,23 @@ def validate(cfg: RunConfig) -> None:
     check(e.target_return not in LATENT_TARGET_RETURNS or m.use_context, "eval.target_return",
           "train_task_best_mean or train_task_best_max without the context encoder "
           f"({' and '.join(LATENT_TARGET_RETURNS)} read z)", e.target_return)
+    for field in dataclasses.fields(SimulatorConfig):
+        value, choices = getattr(cfg.sim, field.name), env_class.simulator_choices
+        if field.name in choices:
+            check_choice(f"sim.{field.name}", value, choices[field.name])
+        else:
+            check(value == field.default, f"sim.{field.name}",
+                  f"{field.default!r}: {cfg.env} has no simulator to set (only the MJX envs "
+                  f"{', '.join(MJX_ENVS)} do)", value)
     # The algorithm's own checks: its stages' ranges, and what bounds eval.eval_every.
     ALGORITHMS.get(cfg.algo).validate(cfg)
+
+
+def make_env(cfg: RunConfig) -> Env:
+    """The run's env, simulated as cfg.sim says where it has a simulator (`validate` has
+    checked that an env without one has cfg.sim at its defaults)."""
+    choices = ENVS.get(cfg.env).simulator_choices
+    return envs.make(cfg.env, **{name: getattr(cfg.sim, name) for name in choices})
 
 
 def stage_hash(*parts: Any) -> str:
@@ -281,5 +303,5 @@ __all__ = ["ALGORITHMS", "Algorithm", "CHOICES", "DATASETS", "HASH_OMITS_DEFAULT
            "LATENT_TARGET_RETURNS", "MEASURED_MEDIUM_RULE", "MODES",
            "ORIGINAL_MEDIUM_STEPS", "PRESETS", "ROLLOUT_ACTIONS", "SHARED_STAGES",
            "DatasetConfig", "EvalConfig", "MetaDTConfig", "RunConfig", "SACConfig",
-           "SplitConfig", "WorldModelConfig", "algo_names", "check_algo", "env_presets",
-           "resolve", "stage_hash", "validate"]
+           "SimulatorConfig", "SplitConfig", "WorldModelConfig", "algo_names", "check_algo",
+           "env_presets", "make_env", "resolve", "stage_hash", "validate"]

@@ -162,6 +162,22 @@ class SplitConfig:
     train_tasks: int = 0           # the first N training tasks; 0 = all
 
 
+@dataclasses.dataclass(frozen=True)
+class SimulatorConfig:
+    """How an env with a simulator (the MJX ones, `Env.simulator_choices`) simulates: its
+    constructor's settings, `envs.make(env, physics=..., matmul_precision=...)`. The data
+    stage hashes the env's settings with its configs (`cache.data_stage_hash`), so data
+    simulated one way are never served to a run of the other; every preset keeps the
+    defaults."""
+    # "fast": at most 4 solver and 8 line-search iterations, and Euler where the gym file asks
+    # for RK4 (brax's MJX models); "exact": the gym files' settings (README: deviations).
+    physics: str = dataclasses.field(default="fast", metadata={HASH_OMITS_DEFAULT: True})
+    # The physics' matrix products: "highest" keeps them float32; "default" is JAX's choice,
+    # TF32 on Ampere and later GPUs, under which Walker-Param diverged to NaN on an H200.
+    matmul_precision: str = dataclasses.field(default="highest",
+                                              metadata={HASH_OMITS_DEFAULT: True})
+
+
 MODES = ("zero_shot", "few_shot")
 # eval.target_return rules that read the training tasks' mean z at every step.
 LATENT_TARGET_RETURNS = ("nearest_train_task_best", "max_mean_nearest_train_task_best")

@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs
 from metadt_jax.algos.common import (EVAL_STREAM, FLOAT_BYTES, TRANSFORMER_STREAM,
                                      WORLD_MODEL_STREAM, FamilyJob, TaskData, cached_stage,
                                      check_finite, mean_test_returns, run_seeds, seed_keys,
@@ -24,7 +23,7 @@ from metadt_jax.algos.meta_dt.train_transformer import (make_meta_dt_train, prep
 from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
 from metadt_jax.cache import (dataset_path, model_dir, model_stage_dir, transformer_hash,
                               world_model_hash)
-from metadt_jax.configs import LATENT_TARGET_RETURNS, MODES, RunConfig, check_algo
+from metadt_jax.configs import LATENT_TARGET_RETURNS, MODES, RunConfig, check_algo, make_env
 from metadt_jax.core.checkpoint import has_checkpoint, load_tree
 from metadt_jax.core.compile_ahead import compile_ahead
 from metadt_jax.core.errors import ConfigError
@@ -369,7 +368,7 @@ def load_trained(cfg: RunConfig, cache: str = "cache") -> TrainedPolicy:
     if check_algo(cfg.algo).family != FAMILY:
         raise ConfigError(f"load_trained loads the Meta-DT family's models; {cfg.algo} is of "
                           f"the {check_algo(cfg.algo).family!r} family")
-    env = envs.make(cfg.env)
+    env = make_env(cfg)
     path = dataset_path(cache, cfg, cfg.dataset, env)
     if not os.path.exists(path):
         raise ConfigError(f"{path} does not exist: this cache holds no {cfg.dataset} dataset "
