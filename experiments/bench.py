@@ -251,14 +251,13 @@ def bench_data(name: str, preset: str = "paper", profile_dir=None, overrides=Non
     With `profile_dir`, one more SAC call runs under the profiler (the SAC row's `profile`,
     per gradient update). `overrides` (stage -> fields, as --set gives them) change the
     preset's config."""
-    import envs
     from metadt_jax.collect import build_datasets as data_stage
     from metadt_jax.collect.sac import make_sac
-    from metadt_jax.configs import resolve
+    from metadt_jax.configs import make_env, resolve
     from metadt_jax.configs.stages import checkpoint_layout
     from metadt_jax.data.dataset import save_dataset
     cfg = resolve(name, preset, overrides=overrides)
-    env = envs.make(name)
+    env = make_env(cfg)
     split = env.task_split()
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]

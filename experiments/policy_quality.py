@@ -5,10 +5,14 @@ action action_high * tanh(mean).
 
     python -m experiments.policy_quality --env cheetah_vel --policies CACHE/datasets/.../policies.npz
                                          [--preset paper] [--episodes 5] [--bar=-60]
+                                         [--physics fast|exact]
 
 Prints one JSON line per (policy, actions): the mean return over all tasks, the median, worst
 and best task, and with --bar the number of tasks whose mean return is above it. --preset
 names the preset the file was made with (its SAC and data config must match the file's).
+--physics rolls the actors out under another MJX physics than the one they were trained and
+their data rolled out under (the preset's): what the benchmark's dynamics do to the same
+policies.
 """
 from __future__ import annotations
 
@@ -55,25 +59,29 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="paper")
     p.add_argument("--episodes", type=positive_int, default=5)
     p.add_argument("--bar", type=float, default=None)
+    p.add_argument("--physics", default=None,
+                   help="fast|exact: the MJX physics of the rollouts (default: the preset's)")
     args = p.parse_args(argv)
     from experiments.run import error_exit
     try:
-        import envs
         from metadt_jax.cache import data_stage_hash
         from metadt_jax.collect.build_datasets import load_dataset_policies
-        from metadt_jax.configs import resolve
+        from metadt_jax.configs import make_env, resolve
         cfg = resolve(args.env, args.preset)
-        env = envs.make(args.env)
+        env = make_env(cfg)   # the physics the policies were made under, in their file's hash
+        rollout_env = env if args.physics is None else make_env(
+            resolve(args.env, args.preset, overrides={"sim": {"physics": args.physics}}))
         split = env.task_split()
         policies = load_dataset_policies(args.policies, data_stage_hash(env, cfg.sac, cfg.data),
                                          split)
         tasks = jax.tree.map(jnp.asarray, split.tasks)
         print(json.dumps({"env": args.env, "policies": args.policies,
                           "episodes_per_task": args.episodes,
+                          "simulator": rollout_env.simulator_settings(),
                           "device": jax.devices()[0].device_kind}), flush=True)
         for kind in KINDS:
             for actions in ACTIONS:
-                returns = policy_returns(env, cfg.sac, policies, tasks, actions, kind,
+                returns = policy_returns(rollout_env, cfg.sac, policies, tasks, actions, kind,
                                          args.episodes, jax.random.key(1))
                 print(json.dumps(summary_row(kind, actions, returns, args.bar)), flush=True)
     except (Exception, KeyboardInterrupt) as err:

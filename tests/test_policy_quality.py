@@ -33,7 +33,7 @@ def test_rows_per_policy_and_action_mode(tmp_path, capsys):
     assert main(["--env", "point_robot", "--preset", "smoke", "--policies", path,
                  "--episodes", "2", "--bar=-1e9"]) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert lines[0]["episodes_per_task"] == 2
+    assert lines[0]["episodes_per_task"] == 2 and lines[0]["simulator"] == {}
     rows = {(r["policy"], r["actions"]): r for r in lines[1:]}
     assert set(rows) == {(k, a) for k in ("expert", "medium")
                          for a in ("stochastic", "deterministic")}
@@ -59,6 +59,11 @@ def test_bad_input_one_clear_line(tmp_path, capsys):
                  "--policies", str(tmp_path / "missing.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.npz" in err[0]
+    # Point-Robot has no physics to roll out under.
+    assert main(["--env", "point_robot", "--preset", "smoke", "--policies", path,
+                 "--physics", "exact"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sim.physics must be 'fast'" in err[0]
     # The file was made with the smoke preset's config, not the paper's.
     assert main(["--env", "point_robot", "--policies", path]) == 2
     err = capsys.readouterr().err.strip().splitlines()
