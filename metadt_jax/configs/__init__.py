@@ -271,8 +271,9 @@ def validate(cfg: RunConfig) -> None:
     check(e.target_return not in LATENT_TARGET_RETURNS or m.use_context, "eval.target_return",
           "train_task_best_mean or train_task_best_max without the context encoder "
           f"({' and '.join(LATENT_TARGET_RETURNS)} read z)", e.target_return)
+    choices = env_class.simulator_choices
     for field in dataclasses.fields(SimulatorConfig):
-        value, choices = getattr(cfg.sim, field.name), env_class.simulator_choices
+        value = getattr(cfg.sim, field.name)
         if field.name in choices:
             check_choice(f"sim.{field.name}", value, choices[field.name])
         else:
