@@ -1,7 +1,7 @@
 """The cache's layout: every path under `--cache` and the hash of every stage it is keyed by.
 
     cache/sac/<env>-<sac hash>/checkpoints.npz       SAC's run: every checkpoint's actor
-    cache/sac/<env>-<sac hash>/scores.json           their scores and the random policy's
+    cache/sac/<env>-<sac hash>/scores[-every<n>].json  their scores and the random policy's
     cache/sac/<env>-<sac hash>/sac.partial           SAC's state while it trains
     <entry>.lock                                     held by the run making the entry
     cache/datasets/<env>-<data hash>/<type>.npz      the medium, expert and mixed datasets
@@ -31,10 +31,12 @@ def data_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> st
 def sac_stage_hash(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig) -> str:
     """The hash of a SAC run and its checkpoint scores: the SAC config, the data seed (the keys
     of SAC and of the scores), how the scores act, and the env's simulator settings; not the
-    Medium rule or the datasets' sizes, which only choose from and roll out of its checkpoints."""
+    Medium rule or the datasets' sizes, which only choose from and roll out of its checkpoints,
+    nor which checkpoints are scored (`sac_scores_path` names that)."""
     settings = env.simulator_settings()
     scored = {"seed": data_cfg.seed, "rollout_actions": data_cfg.rollout_actions}
-    return stage_hash(sac_cfg, scored, *([settings] if settings else []))
+    return stage_hash(dataclasses.replace(sac_cfg, score_every=1), scored,
+                      *([settings] if settings else []))
 
 
 def dataset_path(cache: str, cfg: RunConfig, dataset_type: str, env: Env) -> str:
@@ -56,9 +58,12 @@ def sac_record_path(cache: str, cfg: RunConfig, env: Env) -> str:
     return os.path.join(cache, "sac", folder, "checkpoints.npz")
 
 
-def sac_scores_path(record_path: str) -> str:
-    """The scores of the record's checkpoints, beside it (written after them)."""
-    return os.path.join(os.path.dirname(record_path), "scores.json")
+def sac_scores_path(record_path: str, sac_cfg: SACConfig) -> str:
+    """The scores of the record's checkpoints, beside it (written after them): scores.json
+    with every checkpoint scored, scores-every<n>.json with sac.score_every = n."""
+    n = sac_cfg.score_every
+    return os.path.join(os.path.dirname(record_path),
+                        "scores.json" if n == 1 else f"scores-every{n}.json")
 
 
 def sac_partial_dir(record_path: str) -> str:

@@ -181,3 +181,47 @@ def test_a_nan_checkpoint_stops_the_scoring_naming_its_task():
     with pytest.raises(NonFiniteError, match=r"checkpoint scoring episodes became NaN or inf "
                                              r"on 1 of 50 tasks \(ids \[7\]\)"):
         score_sac_record(env, split, sac, cfg.data, trained)
+
+
+def test_score_every_scores_every_nth_checkpoint_and_the_last(tmp_path):
+    """sac.score_every = n scores checkpoints n-1, 2n-1, ... and the last; the others' scores
+    are None in the record (strict JSON), the normalised rule never picks them, a fixed Medium
+    step may name one (its normalised score is then None), and the finite-episode count is of
+    the scored ones. The default scores every checkpoint; n < 1 is refused."""
+    from types import SimpleNamespace
+
+    from metadt_jax.collect.data_stage import finite_episode_counts
+    from metadt_jax.configs import SACConfig
+    from metadt_jax.configs.stages import scored_checkpoints
+    assert scored_checkpoints(11, 5) == (4, 9, 10)
+    assert scored_checkpoints(4, SACConfig().score_every) == (0, 1, 2, 3)
+    with pytest.raises(ConfigError, match="sac.score_every"):
+        resolve("point_robot", "smoke", overrides={"sac": {"score_every": 0}})
+
+    env = envs.make("point_robot")
+    cfg = resolve("point_robot", "smoke", overrides={"sac": {
+        "total_steps": 160, "save_every": 40, "score_every": 3, "score_episodes": 1,
+        "random_episodes": 1}})
+    split = env.task_split()
+    n_tasks = len(split.train_ids) + len(split.test_ids)
+    actor = Actor(cfg.sac.hidden, env.act_dim).init(jax.random.key(0), np.zeros(env.obs_dim))
+    checkpoints = jax.tree.map(lambda x: np.broadcast_to(x, (n_tasks, 4) + x.shape).copy(), actor)
+    record = score_sac_record(env, split, cfg.sac, cfg.data, SACRecord(checkpoints, {}))
+    table = record.summary["checkpoint_scores"]
+    assert [[v is None for v in row] for row in table] == [[True, True, False, False]] * n_tasks
+    assert np.isfinite([row[2:] for row in table]).all()
+    scores_file = str(tmp_path / "scores-every3.json")
+    save_sac_scores(scores_file, record, "abc")
+    assert load_sac_scores(scores_file, SACRecord(checkpoints, {}), "abc").summary == \
+        record.summary
+
+    picked = select_dataset_policies(record, cfg.sac, cfg.data)         # the 1/3-1/2 rule
+    assert set(picked.summary["medium_checkpoint"]) <= {2, 3}
+    assert None not in picked.summary["medium_normalised_return"]
+    fixed = dataclasses.replace(cfg.data, medium_checkpoint_steps=(40,))   # checkpoint 0
+    picked = select_dataset_policies(record, cfg.sac, fixed)
+    assert picked.summary["medium_checkpoint"] == [0] * n_tasks
+    assert picked.summary["medium_normalised_return"] == [None] * n_tasks
+    counts = finite_episode_counts(cfg, env, picked.summary,
+                                   SimpleNamespace(rewards=np.zeros((n_tasks, 2, 20))))
+    assert counts["checkpoint_scoring"] == n_tasks * 2 * cfg.sac.score_episodes

@@ -18,7 +18,8 @@ from metadt_jax.configs import ALGORITHMS, DATASETS, resolve
 # since: the prompted models of cheetah_vel/paper (meta_dt, wo_com, wo_context), when that
 # preset took the original's prompt windows (configs/presets.py, ORIGINAL_PROMPT_RULE), and
 # every cheetah_vel/paper hash below SAC's, when that preset's Medium rule became a normalised
-# score (MEASURED_MEDIUM_RULE).
+# score (MEASURED_MEDIUM_RULE), and every Meta-World paper hash below SAC's, when that preset
+# came to score every 5th SAC checkpoint (sac.score_every).
 PINNED = json.load(open(os.path.join(os.path.dirname(__file__), "stage_hashes.json")))
 
 

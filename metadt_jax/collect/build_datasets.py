@@ -31,7 +31,7 @@ from metadt_jax.core.checkpoint import remove
 from metadt_jax.collect.rollout import (EpisodeJobs, concat_jobs, episodes_of, make_job_runner,
                                         make_jobs, run_jobs)
 from metadt_jax.collect.sac import Actor, make_policy, make_sac
-from metadt_jax.configs.stages import checkpoint_layout
+from metadt_jax.configs.stages import checkpoint_layout, scored_checkpoints
 from metadt_jax.core.compile_ahead import compile_ahead
 from metadt_jax.cache import data_stage_hash, sac_stage_hash
 from metadt_jax.configs import DatasetConfig, SACConfig
@@ -127,7 +127,8 @@ def stage_batch(env: Env, sac_cfg: SACConfig, data_cfg: DatasetConfig, n_tasks: 
     random policy, then the datasets), so that they share one compiled program."""
     per_job = _job_batch(env, sac_cfg, 1)[0]
     jobs = lambda n: -(-n // per_job)
-    n_ckpt = sac_cfg.total_steps // sac_cfg.save_every
+    n_ckpt = len(scored_checkpoints(sac_cfg.total_steps // sac_cfg.save_every,
+                                    sac_cfg.score_every))
     largest = n_tasks * max(n_ckpt * jobs(sac_cfg.score_episodes) +
                             jobs(sac_cfg.random_episodes), 2 * jobs(data_cfg.episodes_per_task))
     return _job_batch(env, sac_cfg, largest)
@@ -226,7 +227,8 @@ def select_medium(scores: np.ndarray, r_random: np.ndarray, low: float, high: fl
     normalised = (scores - r_random[:, None]) / np.maximum(r_expert - r_random[:, None], 1e-8)
     if fixed_checkpoints is not None:
         return np.broadcast_to(np.asarray(fixed_checkpoints), (len(scores),)).copy(), normalised
-    distance = np.abs(normalised - (low + high) / 2)
+    # Unscored checkpoints (NaN, sac.score_every > 1) are never picked.
+    distance = np.where(np.isnan(normalised), np.inf, np.abs(normalised - (low + high) / 2))
     in_range = (normalised >= low) & (normalised <= high)
     # Prefer in-range checkpoints; fall back to the nearest one (recorded in the metadata).
     return np.argmin(np.where(in_range, distance, distance + 1e6), 1), normalised
@@ -345,15 +347,21 @@ def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
                      trained: SACRecord, compiled: Callable = lambda: None) -> SACRecord:
     """`trained` (SAC's checkpoints and training record) with the scores of every checkpoint
     and of the uniform-random policy, acting as the datasets will (`data.rollout_actions`).
-    `compiled()` waits for the rollout program compiled ahead, if any."""
+    `compiled()` waits for the rollout program compiled ahead, if any. With
+    sac.score_every > 1 only `scored_checkpoints` are scored; the others' scores are None."""
     keys = _data_keys(data_cfg.seed)
     tasks = jax.tree.map(jnp.asarray, split.tasks)
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
+    n_ckpt = jax.tree.leaves(trained.checkpoints)[0].shape[1]
+    ids = np.asarray(scored_checkpoints(n_ckpt, sac_cfg.score_every))
+    every = len(ids) == n_ckpt
+    scored = trained.checkpoints if every else jax.tree.map(lambda x: x[:, ids],
+                                                            trained.checkpoints)
     # "scoring" includes any wait for the rollout program's compile.
     t0 = time.perf_counter()
     compiled()
     scores, r_random = checkpoint_and_random_returns(
-        env, tasks, trained.checkpoints, sac_cfg, keys.score, keys.random,
+        env, tasks, scored, sac_cfg, keys.score, keys.random,
         data_cfg.rollout_actions, stage_batch(env, sac_cfg, data_cfg, n_tasks))
     # A mean is finite only if every episode in it is: one NaN episode names its task here.
     for name, means in (("checkpoint scoring", scores), ("random policy", r_random[:, None])):
@@ -362,6 +370,10 @@ def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
             raise NonFiniteError(f"{name} episodes became NaN or inf on {diverged.size} of "
                                  f"{n_tasks} tasks (ids {diverged.tolist()}): the simulation "
                                  f"diverged")
+    if not every:
+        table = np.full((n_tasks, n_ckpt), None, object)   # None: not scored
+        table[:, ids] = scores
+        scores = table
     return SACRecord(trained.checkpoints, {
         **trained.summary, "after_sac_seconds": {"scoring": time.perf_counter() - t0},
         "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist()})
@@ -375,20 +387,22 @@ def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
                             data_cfg: DatasetConfig) -> DatasetPolicies:
     """Each task's Medium actor by `data_cfg`'s rule (`medium_checkpoints`) and its Expert, the
     last checkpoint, with the record of the choice."""
-    scores = np.asarray(record.summary["checkpoint_scores"])
+    scores = np.asarray(record.summary["checkpoint_scores"], float)   # None (unscored): NaN
     r_random = np.asarray(record.summary["random_return"])
     n_tasks = len(scores)
     medium_ids, normalised = medium_checkpoints(scores, r_random, data_cfg, sac_cfg.save_every)
     chosen = normalised[np.arange(n_tasks), medium_ids]
+    known = chosen[~np.isnan(chosen)]
     pick = lambda ids: jax.tree.map(lambda x: x[np.arange(n_tasks), ids], record.checkpoints)
     summary = {
         **record.summary, "expert_return": scores[:, -1].tolist(),
         "medium_rule": medium_rule_text(data_cfg),
         "medium_checkpoint": medium_ids.tolist(),
         "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
-        "medium_normalised_return": chosen.tolist(),
-        "medium_in_range": bool(np.all((chosen >= data_cfg.medium_low) &
-                                       (chosen <= data_cfg.medium_high))),
+        # None where a fixed Medium step was not scored (sac.score_every > 1).
+        "medium_normalised_return": [None if np.isnan(v) else float(v) for v in chosen],
+        "medium_in_range": bool(np.all((known >= data_cfg.medium_low) &
+                                       (known <= data_cfg.medium_high))),
     }
     return DatasetPolicies(pick(medium_ids), pick(np.full(n_tasks, scores.shape[1] - 1)),
                            summary)

@@ -36,7 +36,7 @@ def ensure_sac_record(cfg: RunConfig, env, cache: str, progress: bool,
     stopped while scoring scores them again without SAC. Runs sharing the cache wait for the
     one making the record."""
     path = sac_record_path(cache, cfg, env)
-    scores_path = sac_scores_path(path)
+    scores_path = sac_scores_path(path, cfg.sac)
     sac_hash, split = sac_stage_hash(env, cfg.sac, cfg.data), env.task_split()
 
     def keep(trained):
@@ -174,7 +174,9 @@ def finite_episode_counts(cfg: RunConfig, env, sac: dict, dataset: OfflineDatase
     n_tasks, n_episodes = dataset.rewards.shape[:2]
     counts = {"datasets": 2 * n_tasks * n_episodes}           # medium and expert; mixed of them
     if sac:
-        scores = np.asarray(sac["checkpoint_scores"], float)
+        # Unscored checkpoints (sac.score_every > 1) are None; strict JSON holds no NaN.
+        scores = np.asarray([v for row in sac["checkpoint_scores"] for v in row if v is not None],
+                            float)
         r_random = np.asarray(sac["random_return"], float)
         if not (np.isfinite(scores).all() and np.isfinite(r_random).all()):
             raise NonFiniteError("the data stage's record holds NaN or inf checkpoint scores")

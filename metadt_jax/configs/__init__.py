@@ -182,6 +182,7 @@ def validate(cfg: RunConfig) -> None:
                         ("sac.updates_per_iteration", s.updates_per_iteration),
                         ("sac.update_unroll", s.update_unroll),
                         ("sac.score_episodes", s.score_episodes),
+                        ("sac.score_every", s.score_every),
                         ("sac.random_episodes", s.random_episodes),
                         ("data.episodes_per_task", d.episodes_per_task),
                         ("world_model.steps", w.steps), ("world_model.batch_size", w.batch_size),

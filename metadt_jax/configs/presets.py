@@ -218,10 +218,12 @@ for _env, _args in {"cheetah_vel": (2000, 5e-5, 100000, 5e-5, 200000),
 def _metaworld_presets(lr: float, medium_steps: Tuple[int, ...]) -> Dict[str, Dict[str, dict]]:
     """Meta-World: paper = Tables 4 and 7 (Medium, 300 trajectories per task; the original's
     Medium checkpoints where its code has them, Reach, else the paper's rule); default and
-    smoke shrink everything for a CPU (each step is a host call into a CPU simulator)."""
+    smoke shrink everything for a CPU (each step is a host call into a CPU simulator). The
+    paper preset scores every 5th of its 200 checkpoints (and the last): scoring all of them
+    would step 200 x 10 episodes x 500 steps per task, five times SAC's 200k env steps."""
     return {
         "paper": {
-            "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000),
+            "sac": dict(total_steps=200000, warmup_steps=5000, save_every=1000, score_every=5),
             "data": dict(episodes_per_task=300, medium_checkpoint_steps=medium_steps,
                          **_MODE_ACTIONS),
             "world_model": dict(steps=50000, valid_every=2500),

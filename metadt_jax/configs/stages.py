@@ -28,6 +28,10 @@ class SACConfig:
     gamma: float = 0.99            # discount
     alpha: float = 0.2             # fixed entropy coefficient
     score_episodes: int = 10       # episodes scoring each checkpoint
+    # Score every n-th checkpoint and the last (`scored_checkpoints`); the Medium rule picks
+    # among the scored ones (fixed Medium steps need no score). Each score costs
+    # score_episodes whole episodes per task: on Meta-World, through its CPU simulators.
+    score_every: int = dataclasses.field(default=1, metadata={HASH_OMITS_DEFAULT: True})
     random_episodes: int = 100     # episodes scoring the uniform-random policy (R_random)
     # Gradient updates per iteration of the compiled loop over one env step's updates
     # (`lax.scan`'s unroll): the same updates in the same order, in fewer loop iterations.
@@ -204,6 +208,12 @@ class CheckpointLayout(NamedTuple):
     save_every is shorter than a round, e.g. 2,000 steps with 50 envs of 200 steps)."""
     rounds_per_checkpoint: int   # 0 when checkpoints fall inside rounds
     per_round: int               # checkpoints per round (1 when rounds_per_checkpoint > 0)
+
+
+def scored_checkpoints(n_ckpt: int, score_every: int) -> Tuple[int, ...]:
+    """Indices of the checkpoints the data stage scores of a SAC run's n_ckpt (checkpoint i
+    holds the actor after (i + 1) x save_every env steps): every score_every-th and the last."""
+    return tuple(i for i in range(n_ckpt) if (i + 1) % score_every == 0 or i == n_ckpt - 1)
 
 
 def checkpoint_layout(cfg: SACConfig, horizon: int) -> CheckpointLayout:
