@@ -218,10 +218,12 @@ def test_score_every_scores_every_nth_checkpoint_and_the_last(tmp_path):
     picked = select_dataset_policies(record, cfg.sac, cfg.data)         # the 1/3-1/2 rule
     assert set(picked.summary["medium_checkpoint"]) <= {2, 3}
     assert None not in picked.summary["medium_normalised_return"]
+    assert isinstance(picked.summary["medium_in_range"], bool)
     fixed = dataclasses.replace(cfg.data, medium_checkpoint_steps=(40,))   # checkpoint 0
     picked = select_dataset_policies(record, cfg.sac, fixed)
     assert picked.summary["medium_checkpoint"] == [0] * n_tasks
     assert picked.summary["medium_normalised_return"] == [None] * n_tasks
+    assert picked.summary["medium_in_range"] is None
     counts = finite_episode_counts(cfg, env, picked.summary,
                                    SimpleNamespace(rewards=np.zeros((n_tasks, 2, 20))))
     assert counts["checkpoint_scoring"] == n_tasks * 2 * cfg.sac.score_episodes

@@ -392,7 +392,6 @@ def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
     n_tasks = len(scores)
     medium_ids, normalised = medium_checkpoints(scores, r_random, data_cfg, sac_cfg.save_every)
     chosen = normalised[np.arange(n_tasks), medium_ids]
-    known = chosen[~np.isnan(chosen)]
     pick = lambda ids: jax.tree.map(lambda x: x[np.arange(n_tasks), ids], record.checkpoints)
     summary = {
         **record.summary, "expert_return": scores[:, -1].tolist(),
@@ -401,8 +400,8 @@ def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
         "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
         # None where a fixed Medium step was not scored (sac.score_every > 1).
         "medium_normalised_return": [None if np.isnan(v) else float(v) for v in chosen],
-        "medium_in_range": bool(np.all((known >= data_cfg.medium_low) &
-                                       (known <= data_cfg.medium_high))),
+        "medium_in_range": None if np.isnan(chosen).any() else bool(
+            np.all((chosen >= data_cfg.medium_low) & (chosen <= data_cfg.medium_high))),
     }
     return DatasetPolicies(pick(medium_ids), pick(np.full(n_tasks, scores.shape[1] - 1)),
                            summary)
