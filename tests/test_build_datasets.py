@@ -2,6 +2,7 @@
 build_datasets.py): which checkpoint each rule takes, and the record's file (the hashes a rule
 is part of: tests/test_cache.py)."""
 import dataclasses
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -14,8 +15,10 @@ from metadt_jax.collect.build_datasets import (SACRecord, load_sac_record, load_
                                                save_sac_record, save_sac_scores,
                                                score_sac_record, select_dataset_policies,
                                                select_medium)
+from metadt_jax.collect.data_stage import finite_episode_counts
 from metadt_jax.collect.sac import Actor
-from metadt_jax.configs import MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, resolve
+from metadt_jax.configs import MEASURED_MEDIUM_RULE, ORIGINAL_MEDIUM_STEPS, SACConfig, resolve
+from metadt_jax.configs.stages import scored_checkpoints
 from metadt_jax.core.errors import ConfigError, DatasetError, NonFiniteError
 
 
@@ -188,11 +191,6 @@ def test_score_every_scores_every_nth_checkpoint_and_the_last(tmp_path):
     are None in the record (strict JSON), the normalised rule never picks them, a fixed Medium
     step may name one (its normalised score is then None), and the finite-episode count is of
     the scored ones. The default scores every checkpoint; n < 1 is refused."""
-    from types import SimpleNamespace
-
-    from metadt_jax.collect.data_stage import finite_episode_counts
-    from metadt_jax.configs import SACConfig
-    from metadt_jax.configs.stages import scored_checkpoints
     assert scored_checkpoints(11, 5) == (4, 9, 10)
     assert scored_checkpoints(4, SACConfig().score_every) == (0, 1, 2, 3)
     with pytest.raises(ConfigError, match="sac.score_every"):

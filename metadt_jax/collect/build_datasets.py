@@ -354,9 +354,9 @@ def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
     n_tasks = jax.tree.leaves(tasks)[0].shape[0]
     n_ckpt = jax.tree.leaves(trained.checkpoints)[0].shape[1]
     ids = np.asarray(scored_checkpoints(n_ckpt, sac_cfg.score_every))
-    every = len(ids) == n_ckpt
-    scored = trained.checkpoints if every else jax.tree.map(lambda x: x[:, ids],
-                                                            trained.checkpoints)
+    # All of them: the archive itself, not a copy of it (1 GB on Cheetah-Vel's paper preset).
+    scored = trained.checkpoints if len(ids) == n_ckpt else jax.tree.map(lambda x: x[:, ids],
+                                                                         trained.checkpoints)
     # "scoring" includes any wait for the rollout program's compile.
     t0 = time.perf_counter()
     compiled()
@@ -370,13 +370,16 @@ def score_sac_record(env: Env, split: TaskSplit, sac_cfg: SACConfig, data_cfg: D
             raise NonFiniteError(f"{name} episodes became NaN or inf on {diverged.size} of "
                                  f"{n_tasks} tasks (ids {diverged.tolist()}): the simulation "
                                  f"diverged")
-    if not every:
-        table = np.full((n_tasks, n_ckpt), None, object)   # None: not scored
-        table[:, ids] = scores
-        scores = table
+    table = np.full((n_tasks, n_ckpt), np.nan)    # [task, n_ckpt], NaN: not scored
+    table[:, ids] = scores
     return SACRecord(trained.checkpoints, {
         **trained.summary, "after_sac_seconds": {"scoring": time.perf_counter() - t0},
-        "random_return": r_random.tolist(), "checkpoint_scores": scores.tolist()})
+        "random_return": r_random.tolist(), "checkpoint_scores": _nan_as_none(table)})
+
+
+def _nan_as_none(values: np.ndarray) -> list:
+    """values as (nested) lists for the record's strict JSON, a NaN (not scored) as None."""
+    return np.where(np.isnan(values), None, values).tolist()
 
 
 # The record's entries that `score_sac_record` adds to a trained record's.
@@ -399,7 +402,7 @@ def select_dataset_policies(record: SACRecord, sac_cfg: SACConfig,
         "medium_checkpoint": medium_ids.tolist(),
         "medium_checkpoint_step": ((medium_ids + 1) * sac_cfg.save_every).tolist(),
         # None where a fixed Medium step was not scored (sac.score_every > 1).
-        "medium_normalised_return": [None if np.isnan(v) else float(v) for v in chosen],
+        "medium_normalised_return": _nan_as_none(chosen),
         "medium_in_range": None if np.isnan(chosen).any() else bool(
             np.all((chosen >= data_cfg.medium_low) & (chosen <= data_cfg.medium_high))),
     }
