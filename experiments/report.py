@@ -27,6 +27,7 @@ import numpy as np
 
 from experiments.episode_pages import write_pages
 from experiments.task_pictures import draw_task_pictures, save_png
+from metadt_jax.configs import omitted_defaults
 
 PAPER_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_results.json")
 ALGO_ORDER = ("meta_dt", "prompt_dt", "generalized_dt", "corro", "csro", "dt", "wo_context",
@@ -125,8 +126,12 @@ def _cell(mean: float, se: float, paper: Optional[Tuple[float, float]]) -> str:
 
 
 def _flat_config(run: dict) -> Dict[str, str]:
-    """The run's config.json (its results' "config") as "stage.field" -> value (JSON)."""
-    flat = {}
+    """The run's config.json (its results' "config") as "stage.field" -> value (JSON). A
+    hash-omitted field the config lacks (saved before the field existed) takes its default,
+    which is what the run ran at."""
+    flat = {field: json.dumps(default, sort_keys=True)
+            for field, default in omitted_defaults().items()
+            if field.partition(".")[0] in (run.get("config") or {})}
     for key, value in (run.get("config") or {}).items():
         for field, x in (value.items() if isinstance(value, dict) else [(None, value)]):
             flat[key if field is None else f"{key}.{field}"] = json.dumps(x, sort_keys=True)

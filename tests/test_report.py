@@ -96,6 +96,27 @@ def test_runs_that_differ_in_config_get_a_row_each(tmp_path):
         "| point_robot (world_model.steps=500) | -9.00 ± 1.00 (-10.70 ± 0.30) | – |"]
 
 
+def test_a_config_saved_before_a_hash_omitted_field_is_not_a_variant(tmp_path):
+    """A run whose config lacks `sac.score_every` (saved before it existed; it ran at the
+    default, 1) shares the row label of runs that hold score_every = 1; a run at another value
+    gets its own."""
+    root = str(tmp_path / "sweeps")
+    older = {"sac": {"total_steps": 100}, "meta_dt": {"seq_len": 20}}
+    newer = {"sac": {"total_steps": 100, "score_every": 1}, "meta_dt": {"seq_len": 20}}
+    shorter = {"sac": {"total_steps": 100, "score_every": 1}, "meta_dt": {"seq_len": 8}}
+    every5 = {"sac": {"total_steps": 100, "score_every": 5}, "meta_dt": {"seq_len": 20}}
+    for folder, config in (("old", older), ("k8", shorter), ("new", newer), ("n5", every5)):
+        _write_run(root, "point_robot", "medium", "meta_dt", "zero_shot", [-9.0, -11.0],
+                   config=config, folder=folder)
+    rows = [line.split(" |")[0] for line in build_report(root).splitlines()
+            if line.startswith("| point_robot")]
+    # "old" and "new" are alike, so each is named by its folder; nothing says score_every=-.
+    assert rows == ["| point_robot (meta_dt.seq_len=8)",
+                    "| point_robot (point_robot/medium/meta_dt/zero_shot/new)",
+                    "| point_robot (point_robot/medium/meta_dt/zero_shot/old)",
+                    "| point_robot (sac.score_every=5)"]
+
+
 def test_report_errors(tmp_path, capsys):
     assert main([str(tmp_path / "missing")]) == 2
     assert main([str(tmp_path)]) == 2

@@ -103,6 +103,14 @@ def _without_omitted_defaults(stage, values: Dict[str, Any]) -> Dict[str, Any]:
             if not (k in omitted and _json_equal(v, omitted[k]))}
 
 
+def omitted_defaults() -> Dict[str, Any]:
+    """"stage.field" -> default of every HASH_OMITS_DEFAULT field of the shared stages and the
+    algorithms' own: what a config saved before such a field existed meant by its absence."""
+    stages = {**SHARED_STAGES, **own_stage_classes()}
+    return {f"{name}.{f.name}": f.default for name, stage in stages.items()
+            for f in dataclasses.fields(stage) if f.metadata.get(HASH_OMITS_DEFAULT)}
+
+
 def _json_equal(a: Any, b: Any) -> bool:
     """Equal as JSON values (a tuple default and the list it is read back as are equal)."""
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
@@ -306,4 +314,4 @@ __all__ = ["ALGORITHMS", "Algorithm", "CHOICES", "DATASETS", "HASH_OMITS_DEFAULT
            "ORIGINAL_MEDIUM_STEPS", "PRESETS", "ROLLOUT_ACTIONS", "SHARED_STAGES",
            "DatasetConfig", "EvalConfig", "MetaDTConfig", "RunConfig", "SACConfig",
            "SimulatorConfig", "SplitConfig", "WorldModelConfig", "algo_names", "check_algo",
-           "env_presets", "make_env", "resolve", "stage_hash", "validate"]
+           "env_presets", "make_env", "omitted_defaults", "resolve", "stage_hash", "validate"]
