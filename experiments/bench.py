@@ -59,15 +59,15 @@ def _peak_memory_mb():
     return None if peak is None else peak / 2 ** 20
 
 
-def _timed(fn, *args):
+def timed(fn, *args):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t0
 
 
-def _paper_dt_config():
+def _paper_dt_config(preset: str = "paper"):
     from metadt_jax.configs import resolve
-    return resolve("cheetah_vel", "paper")
+    return resolve("cheetah_vel", preset)
 
 
 def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
@@ -82,15 +82,34 @@ def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
                   f32(r.uniform(size=(n_tasks, 5, T - cfg.meta_dt.prompt_len + 1))))
 
 
+def seed_train_program(init, run, data, n_seeds: int, program: str):
+    """(step, state): `n_seeds` seeds' training states from `init(key, data)` and their jitted
+    step `step(state, data, steps) -> (state, metrics)`, the seeds run as
+    SEED_PROGRAMS[program] (the state is donated)."""
+    keys = jax.random.split(jax.random.key(0), n_seeds)
+    state = jax.jit(jax.vmap(init, in_axes=(0, None)))(keys, data)
+    step = jax.jit(SEED_PROGRAMS[program](run, data_per_seed=False), static_argnums=2,
+                   donate_argnums=0)
+    return step, state
+
+
+def meta_dt_bench_model(dtype: str, preset: str = "paper"):
+    """(init, run, data, batch) of the train bench's Meta-DT: Cheetah-Vel's `preset` config
+    (paper: batch 128, K = 20, k = 5, d = 128, 3 layers) in compute dtype `dtype`, on synthetic
+    data of Cheetah-Vel's shapes (state 20, action 6, 45 tasks x 20 episodes of 200 steps)."""
+    import dataclasses
+    from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train
+    cfg = _paper_dt_config(preset)
+    m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
+    _, init, run = make_meta_dt_train(m, OBS, ACT, LATENT, T)
+    return (lambda key, _: init(key)), run, _synthetic_dt_data(cfg), m.batch_size
+
+
 def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None) -> list:
     """Rows of steps/s; with `profile_dir`, each program also runs `steps` steps more under the
     profiler and its row gets the kernel summary (`profile`)."""
-    import dataclasses
-    from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
     cfg = _paper_dt_config()
-    data = _synthetic_dt_data(cfg)
-    keys = jax.random.split(jax.random.key(0), n_seeds)
     rows = []
     # The pipeline's seed program on this backend, and with several seeds the other one.
     pipeline_program = seed_program_name()
@@ -99,11 +118,9 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None)
 
     def timed_rows(model, impl, batch, init, run, data):
         for program in programs:
-            state = jax.jit(jax.vmap(init, in_axes=(0, None)))(keys, data)
-            step = jax.jit(SEED_PROGRAMS[program](run, data_per_seed=False), static_argnums=2,
-                           donate_argnums=0)
-            (state, _), compile_s = _timed(step, state, data, steps)
-            (state, _), seconds = _timed(step, state, data, steps)
+            step, state = seed_train_program(init, run, data, n_seeds, program)
+            (state, _), compile_s = timed(step, state, data, steps)
+            (state, _), seconds = timed(step, state, data, steps)
             row = {"bench": "train", "model": model, "impl": impl,
                    "seed_program": program, "pipeline": program == pipeline_program,
                    "seeds": n_seeds, "batch": batch, "steps_per_s": steps / seconds,
@@ -114,10 +131,10 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None)
             rows.append(row)
 
     for dtype in dtypes:
-        m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
-        _, init, run = make_meta_dt_train(m, OBS, ACT, LATENT, T)
-        timed_rows("meta_dt", f"jax {dtype}", m.batch_size, lambda k, _: init(k), run, data)
+        init, run, data, batch = meta_dt_bench_model(dtype)
+        timed_rows("meta_dt", f"jax {dtype}", batch, init, run, data)
     wm = make_world_model_train(cfg.world_model, OBS)
+    data = _synthetic_dt_data(cfg)
     wm_data = {"observations": data.obs, "actions": data.actions, "rewards": data.rtg,
                "next_observations": data.obs}
     timed_rows("world_model", "jax", cfg.world_model.batch_size, wm.init, wm.run, wm_data)
@@ -236,8 +253,8 @@ def bench_eval(n_seeds: int) -> list:
     rows = []
     for mode in ("zero_shot", "few_shot"):
         fn = jax.jit(jax.vmap(getattr(evaluator, mode), in_axes=(0, None, 0, None)))
-        _, first = _timed(fn, params, tasks, keys, None)
-        returns, seconds = _timed(fn, params, tasks, keys, None)
+        _, first = timed(fn, params, tasks, keys, None)
+        returns, seconds = timed(fn, params, tasks, keys, None)
         rows.append({"bench": "eval", "mode": mode, "seeds": n_seeds,
                      "episodes": int(np.prod(returns.shape)), "seconds": seconds,
                      "compile_and_first_s": first})
@@ -273,7 +290,7 @@ def bench_data(name: str, preset: str = "paper", profile_dir=None, overrides=Non
     while done <= cfg.sac.warmup_steps:
         (sac, actors, _), done = jax.block_until_ready(run(sac, per_call)), done + env_steps
     warm_s = time.perf_counter() - t0
-    (sac, actors, _), seconds = _timed(run, sac, per_call)
+    (sac, actors, _), seconds = timed(run, sac, per_call)
     rows = [{"bench": "data", "env": name, "part": "sac", "ms_per_update": 1e3 * seconds / updates,
              "tasks": n_tasks, "updates_per_call": updates, "compile_and_warmup_s": warm_s,
              "projected_s": warm_s + seconds * (cfg.sac.total_steps - done) / env_steps}]
@@ -281,7 +298,7 @@ def bench_data(name: str, preset: str = "paper", profile_dir=None, overrides=Non
         (sac, actors, _), rows[0]["profile"] = trace_kernels(
             run, (sac, per_call), updates, os.path.join(profile_dir, f"sac-{name}"))
     del sac   # the replay buffers
-    env_s = _timed(*_sac_env_steps(env, tasks, cfg.sac.envs_per_task,
+    env_s = timed(*_sac_env_steps(env, tasks, cfg.sac.envs_per_task,
                                    env_steps // cfg.sac.envs_per_task))[1]
     rows.append({"bench": "data", "env": name, "part": "sac_env_steps",
                  "ms_per_iteration": 1e3 * env_s / (env_steps // cfg.sac.envs_per_task),
@@ -298,8 +315,8 @@ def bench_data(name: str, preset: str = "paper", profile_dir=None, overrides=Non
         env, tasks, checkpoints, cfg.sac, jax.random.key(1), jax.random.key(2),
         cfg.data.rollout_actions, data_stage.stage_batch(env, cfg.sac, cfg.data, n_tasks))
     rows.append({"bench": "data", "env": name, "part": "scoring",
-                 "seconds": _timed(scoring)[1]})
-    datasets, seconds = _timed(data_stage.rollout_datasets, env, split, cfg.sac, cfg.data,
+                 "seconds": timed(scoring)[1]})
+    datasets, seconds = timed(data_stage.rollout_datasets, env, split, cfg.sac, cfg.data,
                                policies)
     rows.append({"bench": "data", "env": name, "part": "rollouts", "seconds": seconds})
     with tempfile.TemporaryDirectory() as tmp:
