@@ -4,7 +4,9 @@ Finds each results.json below DIR (a sweep or any tree of runs) and writes DIR/r
 per (dataset, mode) a table in the paper's layout, envs as rows and algorithms as columns,
 mean ± standard error over seeds with the paper's figure beside ours (runs of one env and
 algorithm that differ in their config, e.g. sweeps with `--set`, each get a row named by the
-fields where they differ from the others' most common values)
+fields where they differ from the others' most common values; runs of one experiment split
+by seeds, whose configs differ only in `seed` and `num_seeds` and which share no seed, are one
+row over all their seeds, named under the table)
 (experiments/paper_results.json, copied from the paper's tables), and a table per
 hyperparameter study. Runs trained with eval.eval_every > 0 also get return curves,
 DIR/curves/<env>-<dataset>-<mode>.png: the mean over seeds with a 95% bootstrap confidence
@@ -138,6 +140,57 @@ def _flat_config(run: dict) -> Dict[str, str]:
     return flat
 
 
+# Config fields that say which seeds a run trained, not what it trained.
+SEED_FIELDS = ("seed", "num_seeds")
+
+
+def pool_seeds(runs: List[dict]) -> List[dict]:
+    """Runs of one env, dataset, algo and mode whose configs differ only in their seeds (one
+    experiment split over several runs: sessions, machines, processes) as one run of all their
+    seeds, in seed order: the test return's mean and standard error over seeds (as a run
+    computes them, ddof 1), its per-seed and per-task returns and its return curve (where every
+    run has the same curve steps) over the union. Runs that share a seed, or lack the per-seed
+    returns or the config, stay as they are. A pooled run's `_pooled_dirs` lists its runs."""
+    groups: Dict[tuple, List[dict]] = defaultdict(list)
+    alone = []
+    for r in runs:
+        if "test_return_per_seed" not in r or not r.get("config"):
+            alone.append(r)
+            continue
+        config = {f: v for f, v in _flat_config(r).items() if f not in SEED_FIELDS}
+        groups[(r["dataset"], r["mode"], r["env"], r["algo"],
+                json.dumps(config, sort_keys=True))].append(r)
+    pooled = []
+    for members in groups.values():
+        seeds = [s for r in members for s in r["seeds"]]
+        if len(members) == 1 or len(set(seeds)) < len(seeds):
+            pooled += members
+            continue
+        pooled.append(_pooled_run(sorted(members, key=lambda r: min(r["seeds"]))))
+    return alone + pooled
+
+
+def _pooled_run(members: List[dict]) -> dict:
+    per_seed = np.concatenate([np.asarray(r["test_return_per_seed"], float) for r in members])
+    n = len(per_seed)
+    counts = np.array([len(r["seeds"]) for r in members], float)
+    run = dict(members[0], seeds=[s for r in members for s in r["seeds"]],
+               test_return_per_seed=per_seed.tolist(), test_return_mean=float(per_seed.mean()),
+               test_return_se=float(per_seed.std(ddof=1) / np.sqrt(n)),
+               _pooled_dirs=[r["_dir"] for r in members])
+    if all("test_return_per_task" in r for r in members):
+        per_task = np.array([r["test_return_per_task"] for r in members], float)
+        run["test_return_per_task"] = (counts @ per_task / counts.sum()).tolist()
+    if all("train_return_per_seed" in r for r in members):
+        train = np.concatenate([np.asarray(r["train_return_per_seed"], float) for r in members])
+        run.update(train_return_per_seed=train.tolist(), train_return_mean=float(train.mean()))
+    curves = [r.get("test_return_curve", {}) for r in members]
+    if curves[0].get("steps") and all(c.get("steps") == curves[0]["steps"] for c in curves):
+        run["test_return_curve"] = {"steps": curves[0]["steps"], "per_seed": np.concatenate(
+            [np.asarray(c["per_seed"], float) for c in curves], 1).tolist()}   # [points, S]
+    return run
+
+
 def variant_labels(runs: List[dict], root: str) -> List[str]:
     """One label per run: "" for a run alone in its (dataset, mode, env, algo); otherwise the
     config fields ("stage.field=value, ...") where it differs from the most common value of
@@ -188,6 +241,13 @@ def main_tables(runs: List[dict], paper: dict, root: str = "") -> List[str]:
         seeds = sorted({len(r["seeds"]) for row in by_env.values() for r in row.values()})
         lines += ["", f"Seeds per run: {', '.join(map(str, seeds))}; ± is the standard error "
                       "over seeds of the mean test-task return.", ""]
+        pooled = [(env, r) for env, row in sorted(by_env.items()) for r in row.values()
+                  if "_pooled_dirs" in r]
+        if pooled:
+            lines += ["Pooled over runs that differ only in their seeds: " + "; ".join(
+                f"{env} {r['algo']} from " + ", ".join(
+                    os.path.relpath(d, root) if root else d for d in r["_pooled_dirs"])
+                for env, r in pooled) + ".", ""]
     return lines
 
 
@@ -256,7 +316,10 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS, video: bool = False
     runs = find_runs(root)
     if not runs:
         raise ConfigError(f"no results.json under {root}: nothing to report")
-    curves = plot_curves(runs, root)
+    # Tables and curves pool the runs of one experiment split by seeds; the per-task pictures
+    # and pages draw each run.
+    tabled = pool_seeds(runs)
+    curves = plot_curves(tabled, root)
     pictures = draw_task_pictures(runs, root, ALGO_ORDER)
     pages, no_pages = write_pages(runs, root)
     for line in no_pages:
@@ -264,7 +327,7 @@ def build_report(root: str, paper_path: str = PAPER_RESULTS, video: bool = False
     lines = [f"# Results under {os.path.basename(os.path.abspath(root))}", "",
              f"{len(runs)} runs. Devices: "
              f"{', '.join(sorted({r.get('device', '?') for r in runs}))}.", ""]
-    lines += main_tables(runs, paper, root) + study_tables(runs, paper)
+    lines += main_tables(tabled, paper, root) + study_tables(tabled, paper)
     if curves:
         lines += ["## Curves (mean over seeds, 95% bootstrap CI)", ""]
         lines += [f"![{c}](curves/{c})" for c in curves] + [""]

@@ -5,7 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from experiments.report import bootstrap_ci, bootstrap_indices, build_report, main
+from experiments.report import (bootstrap_ci, bootstrap_indices, build_report, find_runs,
+                               main, pool_seeds)
 
 
 def test_bootstrap_ci_by_hand():
@@ -28,14 +29,15 @@ def test_bootstrap_ci_by_hand():
 
 
 def _write_run(root, env, dataset, algo, mode, per_seed, curve=None, study=None, config=None,
-               folder=None):
+               folder=None, first_seed=0):
     parts = [root, env, dataset, algo, mode] + ([study] if study else []) + \
         ([folder] if folder else [])
     d = os.path.join(*parts)
     os.makedirs(d)
     per_seed = np.asarray(per_seed, float)
     result = {"env": env, "dataset": dataset, "algo": algo, "mode": mode,
-              "seeds": list(range(len(per_seed))), "device": "cpu:cpu",
+              "seeds": list(range(first_seed, first_seed + len(per_seed))),
+              "test_return_per_seed": per_seed.tolist(), "device": "cpu:cpu",
               "test_return_mean": per_seed.mean(),
               "test_return_se": per_seed.std(ddof=1) / np.sqrt(len(per_seed)),
               "test_return_curve": {"steps": [], "per_seed": []}}
@@ -115,6 +117,43 @@ def test_a_config_saved_before_a_hash_omitted_field_is_not_a_variant(tmp_path):
                     "| point_robot (point_robot/medium/meta_dt/zero_shot/new)",
                     "| point_robot (point_robot/medium/meta_dt/zero_shot/old)",
                     "| point_robot (sac.score_every=5)"]
+
+
+def test_runs_split_by_seeds_are_one_row_over_all_their_seeds(tmp_path):
+    """Seeds 0-1 and 2-4 of one config (two sessions' runs) are one row: the mean and standard
+    error (ddof 1) over the five seeds, the curves joined along the seed axis. A run at another
+    config, and two runs sharing a seed, stay rows of their own."""
+    root = str(tmp_path / "sweeps")
+    config = {"seed": 0, "num_seeds": 2, "meta_dt": {"seq_len": 20}}
+    curve2 = [[-20.0, -21.0], [-15.0, -14.0], [-11.0, -10.0]]                # [points, seeds]
+    curve3 = [[-19.0, -22.0, -20.0], [-16.0, -15.0, -14.0], [-12.0, -10.0, -11.0]]
+    _write_run(root, "point_robot", "medium", "meta_dt", "few_shot", [-9.0, -10.0],
+               curve=curve2, config=config, folder="s01")
+    _write_run(root, "point_robot", "medium", "meta_dt", "few_shot", [-11.0, -12.0, -8.0],
+               curve=curve3, config=dict(config, seed=2, num_seeds=3), folder="s234",
+               first_seed=2)
+    _write_run(root, "point_robot", "medium", "meta_dt", "few_shot", [-30.0, -31.0],
+               config=dict(config, meta_dt={"seq_len": 8}), folder="k8")
+    _write_run(root, "point_robot", "medium", "dt", "few_shot", [-15.0, -16.0],
+               config=config, folder="a")
+    _write_run(root, "point_robot", "medium", "dt", "few_shot", [-17.0, -18.0],
+               config=dict(config, seed=1), folder="b", first_seed=1)        # shares seed 1
+    text = build_report(root)
+    # Pooled: -10 ± sd(-9, -10, -11, -12, -8) / sqrt(5) = 1.58 / 2.24 = 0.71.
+    rows = [line for line in text.splitlines() if line.startswith("| point_robot")]
+    assert rows == [
+        "| point_robot | -10.00 ± 0.71 (-10.18 ± 0.18) | -15.50 ± 0.50 (-17.04 ± 0.17) |",
+        "| point_robot (meta_dt.seq_len=8) | -30.50 ± 0.50 (-10.18 ± 0.18) | – |",
+        "| point_robot (seed=1) | – | -17.50 ± 0.50 (-17.04 ± 0.17) |"]
+    assert "Seeds per run: 2, 5;" in text
+    assert ("Pooled over runs that differ only in their seeds: point_robot meta_dt from "
+            "point_robot/medium/meta_dt/few_shot/s01, point_robot/medium/meta_dt/few_shot/s234."
+            ) in text
+    pooled = [r for r in pool_seeds(find_runs(root)) if "_pooled_dirs" in r]
+    assert len(pooled) == 1 and pooled[0]["seeds"] == [0, 1, 2, 3, 4]
+    np.testing.assert_allclose(pooled[0]["test_return_curve"]["per_seed"],
+                               np.concatenate([curve2, curve3], 1))
+    assert os.path.exists(os.path.join(root, "curves", "point_robot-medium-few_shot.png"))
 
 
 def test_report_errors(tmp_path, capsys):
