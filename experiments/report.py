@@ -178,6 +178,9 @@ def _pooled_run(members: List[dict]) -> dict:
                test_return_per_seed=per_seed.tolist(), test_return_mean=float(per_seed.mean()),
                test_return_se=float(per_seed.std(ddof=1) / np.sqrt(n)),
                _pooled_dirs=[r["_dir"] for r in members])
+    # What not every run holds is left out, rather than shown for the first run's seeds alone.
+    for field in ("test_return_per_task", "train_return_per_seed", "train_return_mean"):
+        run.pop(field, None)
     if all("test_return_per_task" in r for r in members):
         per_task = np.array([r["test_return_per_task"] for r in members], float)
         run["test_return_per_task"] = (counts @ per_task / counts.sum()).tolist()
@@ -185,6 +188,7 @@ def _pooled_run(members: List[dict]) -> dict:
         train = np.concatenate([np.asarray(r["train_return_per_seed"], float) for r in members])
         run.update(train_return_per_seed=train.tolist(), train_return_mean=float(train.mean()))
     curves = [r.get("test_return_curve", {}) for r in members]
+    run["test_return_curve"] = {"steps": [], "per_seed": []}
     if curves[0].get("steps") and all(c.get("steps") == curves[0]["steps"] for c in curves):
         run["test_return_curve"] = {"steps": curves[0]["steps"], "per_seed": np.concatenate(
             [np.asarray(c["per_seed"], float) for c in curves], 1).tolist()}   # [points, S]

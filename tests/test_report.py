@@ -154,6 +154,12 @@ def test_runs_split_by_seeds_are_one_row_over_all_their_seeds(tmp_path):
     np.testing.assert_allclose(pooled[0]["test_return_curve"]["per_seed"],
                                np.concatenate([curve2, curve3], 1))
     assert os.path.exists(os.path.join(root, "curves", "point_robot-medium-few_shot.png"))
+    # Curves of other steps are not joined, and the pooled run shows none rather than one
+    # run's seeds.
+    other = [dict(r, test_return_curve={"steps": [1, 2, 3], "per_seed": curve3})
+             if r["seeds"] == [2, 3, 4] else r for r in find_runs(root)]
+    pooled = [r for r in pool_seeds(other) if "_pooled_dirs" in r]
+    assert pooled[0]["test_return_curve"] == {"steps": [], "per_seed": []}
 
 
 def test_report_errors(tmp_path, capsys):
