@@ -34,6 +34,7 @@ import os
 import sys
 import tempfile
 import time
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -80,6 +81,15 @@ def _synthetic_dt_data(cfg, n_tasks=45, n_episodes=20):
                   f32(r.normal(size=(n_tasks, n_episodes, T, LATENT))),
                   jnp.tile(jnp.arange(5), (n_tasks, 1)),
                   f32(r.uniform(size=(n_tasks, 5, T - cfg.meta_dt.prompt_len + 1))))
+
+
+def print_row(row: dict, out: Optional[str] = None) -> None:
+    """One bench row as a JSON line on stdout and, with `out`, appended to that file."""
+    line = json.dumps(row)
+    print(line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
 
 
 def seed_train_program(init, run, data, n_seeds: int, program: str):
@@ -458,11 +468,7 @@ def main(argv=None) -> int:
         for row in new_rows:
             row.update(device=_device(), peak_memory_mb=_peak_memory_mb(),
                        xla_flags=os.environ.get("XLA_FLAGS", ""), overrides=args.set)
-            line = json.dumps(row)
-            print(line, flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(line + "\n")
+            print_row(row, args.out)
             rows.append(row)
 
     if "envs" in what:

@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 
+from experiments.bench import print_row
 from experiments.cli_types import appendable_file, positive_int
 
 POLL_S = 0.02
@@ -123,11 +124,7 @@ def main(argv=None) -> int:
         except RuntimeError as err:
             print(f"error: {err}", file=sys.stderr)
             return 1
-        line = json.dumps(row)
-        print(line, flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(line + "\n")
+        print_row(row, args.out)
         rows.append(row)
     print("\n| processes x seeds | seed-steps/s together | steps/s of each | device |")
     print("|---|---|---|---|")
