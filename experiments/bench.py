@@ -103,23 +103,28 @@ def seed_train_program(init, run, data, n_seeds: int, program: str):
     return step, state
 
 
-def meta_dt_bench_model(dtype: str, preset: str = "paper"):
-    """(init, run, data, batch) of the train bench's Meta-DT: Cheetah-Vel's `preset` config
-    (paper: batch 128, K = 20, k = 5, d = 128, 3 layers) in compute dtype `dtype`, on synthetic
-    data of Cheetah-Vel's shapes (state 20, action 6, 45 tasks x 20 episodes of 200 steps)."""
+def train_bench_inputs(preset: str = "paper"):
+    """(cfg, data) of the train bench: Cheetah-Vel's `preset` config (paper: batch 128, K = 20,
+    k = 5, d = 128, 3 layers) and synthetic data of Cheetah-Vel's shapes (state 20, action 6,
+    45 tasks x 20 episodes of 200 steps)."""
+    cfg = _paper_dt_config(preset)
+    return cfg, _synthetic_dt_data(cfg)
+
+
+def meta_dt_bench_model(cfg, dtype: str):
+    """(init, run, batch) of the train bench's Meta-DT: `cfg`'s in compute dtype `dtype`."""
     import dataclasses
     from metadt_jax.algos.meta_dt.train_transformer import make_meta_dt_train
-    cfg = _paper_dt_config(preset)
     m = dataclasses.replace(cfg.meta_dt, compute_dtype=dtype)
     _, init, run = make_meta_dt_train(m, OBS, ACT, LATENT, T)
-    return (lambda key, _: init(key)), run, _synthetic_dt_data(cfg), m.batch_size
+    return (lambda key, _: init(key)), run, m.batch_size
 
 
 def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None) -> list:
     """Rows of steps/s; with `profile_dir`, each program also runs `steps` steps more under the
     profiler and its row gets the kernel summary (`profile`)."""
     from metadt_jax.algos.meta_dt.train_world_model import make_world_model_train
-    cfg = _paper_dt_config()
+    cfg, data = train_bench_inputs()
     rows = []
     # The pipeline's seed program on this backend, and with several seeds the other one.
     pipeline_program = seed_program_name()
@@ -141,10 +146,9 @@ def bench_train(n_seeds: int, steps: int, dtypes=("float32",), profile_dir=None)
             rows.append(row)
 
     for dtype in dtypes:
-        init, run, data, batch = meta_dt_bench_model(dtype)
+        init, run, batch = meta_dt_bench_model(cfg, dtype)
         timed_rows("meta_dt", f"jax {dtype}", batch, init, run, data)
     wm = make_world_model_train(cfg.world_model, OBS)
-    data = _synthetic_dt_data(cfg)
     wm_data = {"observations": data.obs, "actions": data.actions, "rewards": data.rtg,
                "next_observations": data.obs}
     timed_rows("world_model", "jax", cfg.world_model.batch_size, wm.init, wm.run, wm_data)

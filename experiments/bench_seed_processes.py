@@ -37,9 +37,11 @@ PRESETS = ("paper", "smoke")
 def _child(folder: str, index: int, n_seeds: int, steps: int, dtype: str, preset: str) -> int:
     """One process: compile, say ready, wait for go, time `steps` steps, write the result."""
     import jax
-    from experiments.bench import meta_dt_bench_model, seed_train_program, timed
+    from experiments.bench import (meta_dt_bench_model, seed_train_program, timed,
+                                   train_bench_inputs)
     from metadt_jax.core.seeds import seed_program_name
-    init, run, data, _ = meta_dt_bench_model(dtype, preset)
+    cfg, data = train_bench_inputs(preset)
+    init, run, _ = meta_dt_bench_model(cfg, dtype)
     step, state = seed_train_program(init, run, data, n_seeds, seed_program_name())
     (state, _), first_s = timed(step, state, data, steps)
     open(os.path.join(folder, f"ready-{index}"), "w").close()
